@@ -1,0 +1,97 @@
+"""Source readers behind one function: ``load_sources(spec) -> (SourceData, tasks)``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from relabel.errors import SourceError, SpecError
+from relabel.sources.base import SourceData, concat_sources
+from relabel.spec import (
+    GenerateSource,
+    GoalReached,
+    HDF5Source,
+    MinariSource,
+    NearestGoal,
+    PerSource,
+    RandomChunks,
+    Source,
+    Spec,
+)
+from relabel.split import check_covering, split_nearest_goal, split_random_chunks
+
+
+def _position_key(spec: Spec) -> str | None:
+    if isinstance(spec.reward, GoalReached) or isinstance(spec.split, NearestGoal):
+        pos = spec.reward.position if isinstance(spec.reward, GoalReached) else "achieved_goal"
+        return pos if isinstance(pos, str) else None
+    return None
+
+
+def generated_path(source: GenerateSource, progress: bool, spec_path: str = "<spec>") -> Path:
+    """Path of a built-in dataset, generating and caching it on a miss."""
+    from relabel.sources.generate.cache import ensure_dataset
+
+    cache = Path(source.cache) if source.cache else None
+    try:
+        return ensure_dataset(source.generator, dict(source.params), cache, progress)
+    except ValueError as exc:
+        raise SpecError(spec_path, "source.params", str(exc)) from None
+
+
+def read_source(
+    source: Source, spec: Spec, download: bool, progress: bool, spec_path: str = "<spec>"
+) -> SourceData:
+    """Read one source into columns, with achieved positions where the reward needs them."""
+    from relabel.sources.hdf5 import read_hdf5
+    from relabel.sources.minari import read_minari
+
+    key = _position_key(spec)
+    if isinstance(source, HDF5Source):
+        if key is not None:
+            raise SourceError(
+                f"{source.path}: reward.position must be [start, stop] columns for a flat HDF5 file"
+            )
+        data = read_hdf5(source.path)
+    elif isinstance(source, MinariSource):
+        data = read_minari(source.dataset_id, source.path, spec.observation, key, download)
+    else:
+        path = generated_path(source, progress, spec_path)
+        data = read_minari(None, str(path), spec.observation, key)
+    if isinstance(spec.reward, GoalReached) and isinstance(spec.reward.position, list):
+        a, b = spec.reward.position
+        if b > data.columns.next_obs.shape[1]:
+            raise SourceError(f"{data.origin}: reward.position [{a}, {b}] is past the observation")
+        positions = np.ascontiguousarray(data.columns.next_obs[:, a:b])
+        data = SourceData(data.columns, positions, data.oracle, data.fingerprint, data.origin)
+    return data
+
+
+def load_sources(
+    spec: Spec, download: bool = False, progress: bool = False, spec_path: str = "<spec>"
+) -> tuple[SourceData, np.ndarray]:
+    """Read the spec's source(s) and assign every row to a task.
+
+    Returns:
+        the data and (n,) int16 task index of each row.
+    """
+    n_tasks = len(spec.tasks)
+    if isinstance(spec.split, PerSource):
+        parts = [read_source(t.source, spec, download, progress, spec_path) for t in spec.tasks]  # type: ignore[arg-type]
+        try:
+            data, tasks = concat_sources(parts)
+        except ValueError as exc:
+            raise SourceError(str(exc)) from None
+    else:
+        assert spec.source is not None
+        data = read_source(spec.source, spec, download, progress, spec_path)
+        if isinstance(spec.split, RandomChunks):
+            tasks = split_random_chunks(data.n_rows, spec.split.n_chunks, n_tasks, spec.split.seed)
+        else:
+            if data.positions is None:
+                raise SourceError(f"{data.origin}: nearest_goal needs achieved positions")
+            goals = np.asarray([t.goal for t in spec.tasks], dtype=np.float32)
+            tasks = split_nearest_goal(data.columns.episodes, data.positions, goals)
+    check_covering(tasks, spec.task_names)
+    return data, tasks

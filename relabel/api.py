@@ -1,0 +1,261 @@
+"""The library API: ``build`` a spec into effective datasets, ``read_manifest``, ``inspect``.
+
+The CLI is a thin layer over these functions; everything that validates input lives here.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from relabel import __version__
+from relabel.errors import OutputError, SourceError
+from relabel.policies import Context, TaskPlan, plan_task
+from relabel.rewards import Labels, label_rewards, minimum_rewards
+from relabel.sources import load_sources
+from relabel.sources.base import SourceData
+from relabel.spec import ORACLE_POLICIES, Spec, load_spec
+from relabel.table import FORMAT_VERSION, effective_schema, segment_ends, vectors
+from relabel.writers import discard, publish, temp_name
+from relabel.writers.hdf5 import HDF5PolicyFile
+from relabel.writers.minari import MinariWriter, minari_id
+from relabel.writers.parquet import ParquetWriter
+
+MANIFEST = "manifest.json"
+BATCH_ROWS = 65536
+
+Progress = Callable[[int], None]  # advance by n rows
+
+
+@dataclass(frozen=True)
+class Prepared:
+    """A spec with its source read and labelled: everything a plan needs."""
+
+    spec: Spec
+    data: SourceData
+    tasks: np.ndarray  # (n,) int16
+    labels: Labels
+    context: Context
+
+
+def prepare(spec: Spec, download: bool = False, progress: bool = False,
+            spec_path: str = "<spec>") -> Prepared:
+    """Read the source, split it into tasks and label own rewards."""
+    data, tasks = load_sources(spec, download, progress, spec_path)
+    labels = label_rewards(spec, data, tasks)
+    needs_oracle = [p.kind for p in spec.sharing if p.kind in ORACLE_POLICIES]
+    if needs_oracle and labels.oracle is None:
+        raise SourceError(
+            f"{data.origin}: policy {needs_oracle[0]!r} needs oracle rewards for every task, and "
+            "this reward kind and source give none"
+        )
+    ctx = Context(
+        tasks=tasks,
+        rewards=labels.rewards,
+        terminals=labels.terminals,
+        oracle=labels.oracle,
+        success_terminates=labels.success_terminates,
+        reward_min=minimum_rewards(labels, tasks, len(spec.tasks)),
+    )
+    return Prepared(spec, data, tasks, labels, ctx)
+
+
+def effective_batches(prep: Prepared, plan: TaskPlan, batch_rows: int = BATCH_ROWS
+                      ) -> Iterator[pa.RecordBatch]:
+    """Materialize a plan as record batches of the effective schema, in plan order."""
+    cols = prep.data.columns
+    ends = segment_ends(plan.rows, cols.episodes[plan.rows])
+    schema = effective_schema(cols.obs.shape[1], cols.actions.shape[1])
+    for start in range(0, len(plan.rows), batch_rows):
+        sl = slice(start, start + batch_rows)
+        rows = plan.rows[sl]
+        terminal = plan.terminals[sl]
+        timeout = (cols.timeouts[rows] | ends[sl]) & ~terminal
+        yield pa.RecordBatch.from_arrays(
+            [
+                vectors(cols.obs[rows]),
+                vectors(cols.actions[rows]),
+                vectors(cols.next_obs[rows]),
+                pa.array(plan.rewards[sl]),
+                pa.array(terminal),
+                pa.array(timeout),
+                pa.array(plan.weights[sl]),
+                pa.array(plan.shared[sl]),
+                pa.array(plan.source_tasks[sl]),
+                pa.array(cols.episodes[rows]),
+                pa.array(cols.steps[rows]),
+                pa.array(rows),
+            ],
+            schema=schema,
+        )
+
+
+def task_stats(prep: Prepared, plan: TaskPlan, task: int) -> dict[str, Any]:
+    """Rows own/shared, reward sums, and the true success rate of the shared rows (Table 5)."""
+    shared = plan.shared
+    stats: dict[str, Any] = {
+        "rows_own": int((~shared).sum()),
+        "rows_shared": int(shared.sum()),
+        "reward_sum_own": float(plan.rewards[~shared].sum()),
+        "reward_sum_shared": float(plan.rewards[shared].sum()),
+        "reward_min": float(prep.context.reward_min[task]),
+        "oracle_success_shared": None,
+    }
+    oracle = prep.labels.oracle
+    if oracle is not None and shared.any():
+        stats["oracle_success_shared"] = float((oracle[plan.rows[shared], task] > 0).mean())
+    return stats
+
+
+def manifest_header(prep: Prepared, spec_path: str) -> dict[str, Any]:
+    cols = prep.data.columns
+    return {
+        "format_version": FORMAT_VERSION,
+        "tool_version": __version__,
+        "spec_hash": prep.spec.content_hash(),
+        "source_fingerprint": prep.data.fingerprint,
+        "spec_path": spec_path,
+        "spec": prep.spec.model_dump(mode="json"),
+        "obs_dim": int(cols.obs.shape[1]),
+        "act_dim": int(cols.actions.shape[1]),
+        "tasks": prep.spec.task_names,
+        "source_rows": prep.data.n_rows,
+        "oracle": prep.labels.oracle is not None,
+        "policies": {},
+    }
+
+
+def build(
+    spec: Spec,
+    out: str | Path | None = None,
+    *,
+    spec_path: str = "<spec>",
+    dry_run: bool = False,
+    download: bool = False,
+    progress: Callable[[str, int], Progress] | None = None,
+) -> dict[str, Any]:
+    """Materialize every sharing policy of ``spec`` and return the manifest.
+
+    The old manifest is removed first and the new one written last, so a folder with a
+    manifest is always complete. With ``dry_run`` nothing is written and the returned manifest
+    holds the per-task statistics of what would be written.
+
+    Args:
+        spec: a validated spec.
+        out: output folder; defaults to ``spec.output.dir``.
+        spec_path: the spec's file name, for messages and the manifest.
+        dry_run: plan only.
+        download: allow a Minari source to be downloaded.
+        progress: ``progress(description, total_rows)`` returns an ``advance(n)`` callable.
+    """
+    out_dir = Path(out if out is not None else spec.output.dir)
+    prep = prepare(spec, download, progress is not None, spec_path)
+    manifest = manifest_header(prep, spec_path)
+    plans = {p.kind: None for p in spec.sharing}
+    if dry_run:
+        for kind in plans:
+            per_task = {}
+            for i, name in enumerate(spec.task_names):
+                per_task[name] = task_stats(prep, plan_task(kind, prep.context, i), i)
+            manifest["policies"][kind] = {"kind": kind, "tasks": per_task}
+        return manifest
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / MANIFEST).unlink(missing_ok=True)
+    for kind in plans:
+        manifest["policies"][kind] = write_policy(prep, kind, out_dir, progress)
+    write_json(out_dir / MANIFEST, manifest)
+    return manifest
+
+
+def write_policy(prep: Prepared, kind: str, out_dir: Path,
+                 progress: Callable[[str, int], Progress] | None) -> dict[str, Any]:
+    """Plan and write every task of one policy in every format of the spec."""
+    spec, cols = prep.spec, prep.data.columns
+    formats = spec.output.formats
+    obs_dim, act_dim = cols.obs.shape[1], cols.actions.shape[1]
+    h5 = None
+    if "hdf5" in formats:
+        h5 = HDF5PolicyFile(out_dir / f"{kind}.hdf5", {"policy": kind, "spec": spec.name})
+    minari_root = Path(spec.output.minari_root or out_dir / "minari")
+    entry: dict[str, Any] = {"kind": kind, "tasks": {}, "files": {"parquet": {}}, "rounds": []}
+    try:
+        for i, name in enumerate(spec.task_names):
+            plan = plan_task(kind, prep.context, i)
+            advance = progress(f"{kind}/{name}", len(plan.rows)) if progress else None
+            writers: list[Any] = [ParquetWriter(out_dir / kind / f"{name}.parquet",
+                                                effective_schema(obs_dim, act_dim),
+                                                {"policy": kind, "task": name})]
+            if h5 is not None:
+                writers.append(h5.task(name, len(plan.rows), obs_dim, act_dim))
+            if "minari" in formats:
+                writers.append(MinariWriter(minari_root, minari_id(spec.name, kind, name)))
+            try:
+                for batch in effective_batches(prep, plan):
+                    for w in writers:
+                        w.write(batch)
+                    if advance:
+                        advance(batch.num_rows)
+                for w in writers:
+                    w.close()
+            except BaseException:
+                for w in writers:
+                    w.abort()
+                raise
+            entry["tasks"][name] = task_stats(prep, plan, i)
+            entry["files"]["parquet"][name] = f"{kind}/{name}.parquet"
+            if "minari" in formats:
+                entry["files"].setdefault("minari", {})[name] = str(
+                    minari_root / minari_id(spec.name, kind, name))
+        if h5 is not None:
+            h5.close()
+            entry["files"]["hdf5"] = f"{kind}.hdf5"
+    except BaseException:
+        if h5 is not None:
+            h5.abort()
+        raise
+    return entry
+
+
+def write_json(path: Path, obj: Any) -> None:
+    """Write JSON atomically: temp name, fsync, rename."""
+    tmp = temp_name(path)
+    try:
+        with open(tmp, "w") as f:
+            json.dump(obj, f, indent=2, sort_keys=False)
+            f.write("\n")
+            f.flush()
+            os.fsync(f.fileno())
+    except BaseException:
+        discard(tmp)
+        raise
+    publish(tmp, path)
+
+
+def read_manifest(out: str | Path) -> dict[str, Any]:
+    """Load ``OUT/manifest.json``; raises OutputError when the build is missing or incomplete."""
+    path = Path(out) / MANIFEST
+    if not Path(out).is_dir():
+        raise OutputError(f"{out}: no such build folder")
+    if not path.exists():
+        raise OutputError(f"{out}: no {MANIFEST}: the build is missing or did not complete")
+    try:
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise OutputError(f"{path}: not valid JSON ({exc})") from None
+    version = manifest.get("format_version")
+    if version != FORMAT_VERSION:
+        raise OutputError(f"{path}: format_version {version}, this tool reads {FORMAT_VERSION}")
+    return manifest
+
+
+def build_file(spec_path: str | Path, **kwargs: Any) -> dict[str, Any]:
+    """``build`` from a spec file path."""
+    spec = load_spec(spec_path)
+    return build(spec, spec_path=str(spec_path), **kwargs)

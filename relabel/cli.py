@@ -1,0 +1,166 @@
+"""``relabel``: a thin Typer app over :mod:`relabel.api`."""
+
+from __future__ import annotations
+
+import contextlib
+import sys
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.table import Table
+
+from relabel import __version__
+from relabel.errors import RelabelError
+
+app = typer.Typer(
+    help="Share multi-task offline RL data without cross-task reward labels (UDS / CUDS).",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+err = Console(stderr=True)
+out = Console()
+
+
+def _fail(exc: RelabelError) -> None:
+    err.print(f"[red]error:[/red] {exc}", highlight=False, markup=True, soft_wrap=True)
+    raise typer.Exit(exc.exit_code)
+
+
+@contextlib.contextmanager
+def errors() -> Iterator[None]:
+    """Turn library errors into one line on stderr and the error's exit code."""
+    try:
+        yield
+    except RelabelError as exc:
+        _fail(exc)
+    except KeyboardInterrupt:
+        err.print("interrupted: nothing incomplete was left under a final name")
+        raise typer.Exit(130) from None
+
+
+@contextlib.contextmanager
+def row_progress(quiet: bool) -> Iterator[Callable[[str, int], Callable[[int], None]] | None]:
+    if quiet:
+        yield None
+        return
+    bar = Progress(
+        TextColumn("{task.description:<28}"), BarColumn(), MofNCompleteColumn(),
+        TimeRemainingColumn(), console=err, transient=False,
+    )
+
+    def start(description: str, total: int) -> Callable[[int], None]:
+        task = bar.add_task(description, total=total)
+        return lambda n: bar.advance(task, n)
+
+    with bar:
+        yield start
+
+
+@app.command()
+def build(
+    spec: Annotated[Path, typer.Argument(help="YAML spec file.")],
+    out_dir: Annotated[Path | None, typer.Option("--out", help="Override output.dir.")] = None,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="Plan and print; write nothing.")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.")] = False,
+    download: Annotated[
+        bool, typer.Option("--download", help="Allow downloading a missing Minari dataset.")
+    ] = False,
+) -> None:
+    """Materialize every sharing policy the spec names."""
+    from relabel import api
+
+    with errors(), row_progress(quiet or dry_run) as progress:
+        manifest = api.build_file(spec, out=out_dir, dry_run=dry_run, download=download,
+                                  progress=progress)
+    where = out_dir or manifest["spec"]["output"]["dir"]
+    _print_policies(manifest, title=f"{'plan (dry run)' if dry_run else 'built'}: {where}")
+
+
+@app.command()
+def inspect(out_dir: Annotated[Path, typer.Argument(help="A build folder.")]) -> None:
+    """Per policy and task: rows own/shared, reward sums, oracle success of shared rows."""
+    from relabel import api
+
+    with errors():
+        manifest = api.read_manifest(out_dir)
+    _print_policies(manifest, title=f"{out_dir} (spec {manifest['spec']['name']})")
+    _print_rounds(manifest)
+
+
+def _fmt(v: Any, pct: bool = False) -> str:
+    if v is None:
+        return "-"
+    return f"{100 * v:.1f}%" if pct else f"{v:g}"
+
+
+def _print_policies(manifest: dict[str, Any], title: str) -> None:
+    t = Table(title=title)
+    for col in ("policy", "task", "own rows", "shared rows", "own reward sum",
+                "shared reward sum", "shared truly successful"):
+        t.add_column(col, justify="left" if col in ("policy", "task") else "right")
+    for kind, entry in manifest["policies"].items():
+        for name, s in entry["tasks"].items():
+            t.add_row(kind, name, str(s["rows_own"]), str(s["rows_shared"]),
+                      _fmt(s["reward_sum_own"]), _fmt(s["reward_sum_shared"]),
+                      _fmt(s["oracle_success_shared"], pct=True))
+    out.print(t)
+
+
+def _print_rounds(manifest: dict[str, Any]) -> None:
+    for kind, entry in manifest["policies"].items():
+        rounds = entry.get("rounds") or []
+        if not rounds:
+            continue
+        t = Table(title=f"{kind}: rescoring rounds")
+        for col in ("round", "task", "kept mass", "weighted true success", "tau", "weights 0..1"):
+            t.add_column(col)
+        for r in rounds:
+            for name, s in r["tasks"].items():
+                t.add_row(str(r["round"]), name, _fmt(s.get("mean_weight")),
+                          _fmt(s.get("oracle_success_weighted"), pct=True),
+                          _fmt(s.get("tau")), _sparkline(s.get("histogram", [])))
+        out.print(t)
+
+
+def _sparkline(counts: list[int]) -> str:
+    if not counts or max(counts) == 0:
+        return ""
+    bars = "▁▂▃▄▅▆▇█"
+    top = max(counts)
+    return "".join(bars[min(7, int(7 * c / top + 0.999)) if c else 0] for c in counts)
+
+
+def _mount_optional() -> None:
+    """Sub-apps that live in their own modules."""
+    try:
+        from relabel.generate_cli import generate_app
+    except ImportError:
+        return
+    app.add_typer(generate_app, name="generate", help="Generate a built-in dataset locally.")
+
+
+_mount_optional()
+
+
+@app.command()
+def version() -> None:
+    """Print the tool and data format versions."""
+    from relabel.table import FORMAT_VERSION
+
+    out.print(f"relabel {__version__} (format {FORMAT_VERSION})")
+
+
+def main() -> None:
+    try:
+        app()
+    except SystemExit as exc:
+        sys.exit(exc.code)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,43 @@
+"""Errors the library raises on bad input. Each message is one line a user can act on."""
+
+from __future__ import annotations
+
+
+class RelabelError(Exception):
+    """Base class: the CLI prints ``str(error)`` on one line and exits with ``exit_code``."""
+
+    exit_code = 1
+
+
+class SpecError(RelabelError):
+    """A spec file that does not parse or validate: ``FILE: field.path: what is wrong``."""
+
+    exit_code = 2
+
+    def __init__(self, path: str, field: str, message: str) -> None:
+        self.path = path
+        self.field = field
+        self.message = message
+        where = f"{path}: {field}: " if field else f"{path}: "
+        super().__init__(where + message)
+
+
+class SourceError(RelabelError):
+    """A dataset that is missing, unreadable or not shaped as the spec says."""
+
+    exit_code = 2
+
+
+class OutputError(RelabelError):
+    """A build folder that is missing, incomplete or of another format version."""
+
+    exit_code = 2
+
+
+class MissingDependencyError(RelabelError):
+    """An optional dependency is not installed; the message names the pip command."""
+
+    exit_code = 2
+
+    def __init__(self, module: str, extra: str) -> None:
+        super().__init__(f"{module} is not installed: run `pip install {extra}`")

@@ -1,0 +1,74 @@
+"""Own-task reward labelling, and the oracle rewards of every row for every task."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from relabel.errors import SourceError
+from relabel.sources.base import SourceData
+from relabel.spec import FromSource, GoalReached, Spec
+
+
+@dataclass(frozen=True)
+class Labels:
+    """Rewards for each row's own task, and what relabelling needs to know about them.
+
+    Attributes:
+        rewards: (n,) float32 reward of each row for its own task.
+        terminals: (n,) bool terminal of each row for its own task.
+        oracle: (n, n_tasks) float32 true reward of each row for every task, or None.
+        success_terminates: a row is terminal for a task exactly when it solves it, so a
+            relabelled reward also decides the relabelled terminal (goal_reached with
+            terminate_on_success). Otherwise terminals are the environment's and stay.
+        binary: rewards are 0/1 success labels.
+    """
+
+    rewards: np.ndarray
+    terminals: np.ndarray
+    oracle: np.ndarray | None
+    success_terminates: bool
+    binary: bool
+
+
+def goal_oracle(positions: np.ndarray, goals: np.ndarray, radius: float) -> np.ndarray:
+    """(n, n_tasks) float32: 1 where the position is within ``radius`` of each task's goal."""
+    dist = np.linalg.norm(positions[:, None, :] - goals[None, :, :], axis=-1)
+    return (dist <= radius).astype(np.float32)
+
+
+def label_rewards(spec: Spec, data: SourceData, tasks: np.ndarray) -> Labels:
+    """Label each row for its own task as the spec's reward section says."""
+    n = data.n_rows
+    own = np.arange(n)
+    if isinstance(spec.reward, GoalReached):
+        if data.positions is None:
+            raise SourceError(f"{data.origin}: reward.position: no achieved positions in the source")
+        goals = np.asarray([t.goal for t in spec.tasks], dtype=np.float32)
+        oracle = goal_oracle(data.positions, goals, spec.reward.radius)
+        rewards = oracle[own, tasks]
+        terms = rewards > 0 if spec.reward.terminate_on_success else data.columns.terminals
+        return Labels(rewards, terms, oracle, spec.reward.terminate_on_success, True)
+    assert isinstance(spec.reward, FromSource)
+    rewards = data.columns.rewards.astype(np.float32)
+    binary = bool(np.isin(rewards, (0.0, 1.0)).all())
+    oracle = None
+    names = spec.task_names
+    if any(name in data.oracle for name in names):
+        oracle = np.zeros((n, len(names)), dtype=np.float32)
+        for i, name in enumerate(names):
+            if name in data.oracle:
+                oracle[:, i] = data.oracle[name]
+    return Labels(rewards, data.columns.terminals.copy(), oracle, False, binary)
+
+
+def minimum_rewards(labels: Labels, tasks: np.ndarray, n_tasks: int) -> np.ndarray:
+    """(n_tasks,) the UDS reward: 0 for binary rewards, else the task's own minimum (raw units)."""
+    if labels.binary:
+        return np.zeros(n_tasks, dtype=np.float32)
+    out = np.zeros(n_tasks, dtype=np.float32)
+    for i in range(n_tasks):
+        own = labels.rewards[tasks == i]
+        out[i] = own.min() if len(own) else 0.0
+    return out

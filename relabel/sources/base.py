@@ -1,0 +1,96 @@
+"""What every source reader returns: numpy columns plus what rewards and oracles need."""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from relabel.table import Columns
+
+
+@dataclass(frozen=True)
+class SourceData:
+    """One source, read into memory.
+
+    Attributes:
+        columns: the transitions, episode-ordered, ``next_obs`` never crossing an episode.
+        positions: (n, 2) float32 achieved position after each step, where the reward needs it.
+        oracle: task name -> (n,) float32 true reward of each row for that task, where the
+            source records it (Meta-World generated data does, for tasks on the same object).
+        fingerprint: a short digest of what was read, for the manifest.
+        origin: where it came from, in words, for messages.
+    """
+
+    columns: Columns
+    positions: np.ndarray | None
+    oracle: dict[str, np.ndarray] = field(default_factory=dict)
+    fingerprint: str = ""
+    origin: str = ""
+
+    @property
+    def n_rows(self) -> int:
+        return len(self.columns.rewards)
+
+
+def fingerprint_arrays(*arrays: np.ndarray) -> str:
+    """A cheap content digest: shapes plus a strided sample of each array's bytes."""
+    h = hashlib.sha256()
+    for a in arrays:
+        h.update(str(a.shape).encode() + str(a.dtype).encode())
+        flat = np.ascontiguousarray(a).reshape(-1)
+        step = max(1, flat.size // 4096)
+        h.update(np.ascontiguousarray(flat[::step]).tobytes())
+    return h.hexdigest()[:16]
+
+
+def concat_sources(parts: list[SourceData]) -> tuple[SourceData, np.ndarray]:
+    """Stack several sources (the per_source split) and say which rows came from which.
+
+    Episode ids are renumbered so that they stay unique across parts.
+
+    Returns:
+        the stacked source and (n,) int16 index of the part each row came from.
+    """
+    offset = 0
+    eps, which = [], []
+    for i, p in enumerate(parts):
+        e = p.columns.episodes
+        _, dense = np.unique(e, return_inverse=True)
+        eps.append(dense.astype(np.int64) + offset)
+        offset += int(dense.max()) + 1 if len(e) else 0
+        which.append(np.full(p.n_rows, i, dtype=np.int16))
+
+    def cat(name: str) -> np.ndarray:
+        return np.concatenate([getattr(p.columns, name) for p in parts])
+
+    dims = {p.columns.obs.shape[1] for p in parts}
+    adims = {p.columns.actions.shape[1] for p in parts}
+    if len(dims) > 1 or len(adims) > 1:
+        shapes = ", ".join(
+            f"{p.origin}: obs {p.columns.obs.shape[1]}, action {p.columns.actions.shape[1]}"
+            for p in parts
+        )
+        raise ValueError(f"task sources disagree on shapes ({shapes})")
+    cols = Columns(
+        obs=cat("obs"),
+        actions=cat("actions"),
+        next_obs=cat("next_obs"),
+        rewards=cat("rewards"),
+        terminals=cat("terminals"),
+        timeouts=cat("timeouts"),
+        episodes=np.concatenate(eps),
+        steps=cat("steps"),
+    )
+    positions = None
+    if all(p.positions is not None for p in parts):
+        positions = np.concatenate([p.positions for p in parts])  # type: ignore[misc]
+    keys = sorted({k for p in parts for k in p.oracle})
+    oracle = {
+        k: np.concatenate([p.oracle.get(k, np.zeros(p.n_rows, np.float32)) for p in parts])
+        for k in keys
+    }
+    fp = hashlib.sha256("".join(p.fingerprint for p in parts).encode()).hexdigest()[:16]
+    origin = " + ".join(p.origin for p in parts)
+    return SourceData(cols, positions, oracle, fp, origin), np.concatenate(which)

@@ -1,0 +1,64 @@
+"""Validation of generator parameters: one-line ``ValueError`` messages naming the parameter."""
+
+from __future__ import annotations
+
+import math
+import numbers
+from collections.abc import Iterable, Mapping
+from typing import Any
+
+
+def check_params(
+    generator: str,
+    params: Mapping[str, Any],
+    *,
+    choices: Mapping[str, tuple[str, ...]] | None = None,
+    positive_ints: Iterable[str] = (),
+    ints: Iterable[str] = (),
+    nonnegative_floats: Iterable[str] = (),
+    defaults: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Return ``params`` with defaults filled in, every value checked and normalised.
+
+    Every name in ``choices``, ``positive_ints``, ``ints`` and ``nonnegative_floats`` is a known
+    parameter; those without a default are required. Unknown names are an error.
+    """
+    if not isinstance(params, Mapping):
+        raise ValueError(f"{generator}: parameters must be a mapping, got {type(params).__name__}")
+    choices, defaults = choices or {}, defaults or {}
+    positive_ints, ints, floats = tuple(positive_ints), tuple(ints), tuple(nonnegative_floats)
+    known = (*choices, *positive_ints, *ints, *floats)
+    unknown = sorted(set(params) - set(known))
+    if unknown:
+        raise ValueError(f"{generator}: unknown parameter {unknown[0]!r} "
+                         f"(expected: {', '.join(known)})")
+    merged = {**defaults, **params}
+    missing = [name for name in known if name not in merged]
+    if missing:
+        raise ValueError(f"{generator}: missing parameter {missing[0]!r}")
+    out: dict[str, Any] = {}
+    for name, allowed in choices.items():
+        value = merged[name]
+        if value not in allowed:
+            raise ValueError(f"{generator}: {name} must be one of {', '.join(allowed)}; "
+                             f"got {value!r}")
+        out[name] = str(value)
+    for name in (*positive_ints, *ints):
+        value = _as_int(generator, name, merged[name])
+        if name in positive_ints and value <= 0:
+            raise ValueError(f"{generator}: {name} must be a positive integer, got {value}")
+        out[name] = value
+    for name in floats:
+        value = merged[name]
+        if isinstance(value, bool) or not isinstance(value, numbers.Real) or not (
+            math.isfinite(value) and value >= 0
+        ):
+            raise ValueError(f"{generator}: {name} must be a finite number >= 0, got {value!r}")
+        out[name] = float(value)
+    return dict(sorted(out.items()))
+
+
+def _as_int(generator: str, name: str, value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise ValueError(f"{generator}: {name} must be an integer, got {value!r}")
+    return int(value)

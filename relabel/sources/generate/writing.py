@@ -1,0 +1,128 @@
+"""Turning generated episodes into a Minari dataset, and the progress bar generators share.
+
+Minari's conventions, which every generator follows (T = steps in the episode):
+
+    index            0      1      ...    T-1      T
+    observations     o_0    o_1    ...    o_{T-1}  o_T      (T+1 rows)
+    actions          a_0    a_1    ...    a_{T-1}           (T rows)
+    rewards          r_0    r_1    ...    r_{T-1}           r_t follows a_t from o_t to o_{t+1}
+    terminations / truncations                              (T rows)
+    infos[key]       i_0    i_1    ...    i_{T-1}  i_T      i_0 from reset, i_{t+1} from step t
+
+So ``infos[key][1:]`` lines up with ``rewards``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import warnings
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+MINARI_ROOT_ENV = "MINARI_DATASETS_PATH"
+
+
+def episode_buffer(
+    observations: dict[str, np.ndarray] | np.ndarray,
+    actions: np.ndarray,
+    rewards: np.ndarray,
+    terminations: np.ndarray,
+    truncations: np.ndarray,
+    infos: dict[str, Any] | None = None,
+    seed: int | None = None,
+):
+    """One Minari ``EpisodeBuffer`` from whole-episode arrays (shapes as in the module table)."""
+    from minari.data_collector.episode_buffer import EpisodeBuffer
+
+    n = len(rewards)
+    if len(actions) != n or len(terminations) != n or len(truncations) != n:
+        raise ValueError("actions, rewards, terminations and truncations differ in length")
+    return EpisodeBuffer(
+        seed=seed,
+        observations=observations,
+        actions=actions,
+        rewards=np.asarray(rewards, dtype=np.float64),
+        terminations=np.asarray(terminations, dtype=bool),
+        truncations=np.asarray(truncations, dtype=bool),
+        infos=infos if infos is not None else {},
+    )
+
+
+@contextlib.contextmanager
+def minari_root(root: Path) -> Iterator[None]:
+    """Point Minari's dataset root at ``root`` for the duration (process-wide, not thread-safe)."""
+    old = os.environ.get(MINARI_ROOT_ENV)
+    os.environ[MINARI_ROOT_ENV] = str(root)
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop(MINARI_ROOT_ENV, None)
+        else:
+            os.environ[MINARI_ROOT_ENV] = old
+
+
+def write_minari_dataset(
+    root: Path,
+    dataset_id: str,
+    buffers: list,
+    env_spec,
+    algorithm_name: str,
+    description: str,
+) -> Path:
+    """Write ``buffers`` as Minari dataset ``dataset_id`` under Minari root ``root``.
+
+    Returns the dataset's data folder, the path ``minari.MinariDataset(path)`` accepts.
+    """
+    import minari
+
+    with minari_root(root), warnings.catch_warnings():
+        # Minari warns about every metadata field left empty (author e-mail, permalink...).
+        warnings.simplefilter("ignore", UserWarning)
+        minari.create_dataset_from_buffers(
+            dataset_id=dataset_id,
+            buffer=buffers,
+            env=env_spec,
+            eval_env=env_spec,
+            algorithm_name=algorithm_name,
+            author="relabel",
+            description=description,
+        )
+    return root / dataset_id / "data"
+
+
+@contextlib.contextmanager
+def progress_bar(description: str, total: int, enabled: bool) -> Iterator[Any]:
+    """A rich progress bar over ``total`` transitions; yields ``advance(n)``."""
+    if not enabled:
+        yield lambda n: None
+        return
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    columns = (
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+    )
+    with Progress(*columns, transient=False) as bar:
+        task = bar.add_task(description, total=total)
+        yield lambda n: bar.advance(task, n)
+
+
+def episode_lengths(transitions: int, episode_steps: int) -> list[int]:
+    """Split ``transitions`` into whole episodes of ``episode_steps`` and one shorter remainder."""
+    full, rest = divmod(transitions, episode_steps)
+    return [episode_steps] * full + ([rest] if rest else [])

@@ -1,0 +1,145 @@
+"""Read a Minari dataset (local id, folder path, or download when allowed) into columns."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from relabel.errors import SourceError
+from relabel.sources.base import SourceData, fingerprint_arrays
+from relabel.table import Columns
+
+
+def open_minari(dataset_id: str | None, path: str | None, download: bool) -> Any:
+    """Open a Minari dataset by folder path or by id in the local root.
+
+    Args:
+        dataset_id: e.g. ``D4RL/antmaze/medium-play-v1``; looked up under ``MINARI_DATASETS_PATH``.
+        path: a dataset folder (the one holding ``data/``) or its ``data`` folder.
+        download: fetch a missing ``dataset_id`` from the Minari server (needs a network).
+    """
+    import minari
+
+    if path is not None:
+        p = Path(path)
+        data = p / "data" if (p / "data").is_dir() else p
+        if not (data / "metadata.json").exists():
+            raise SourceError(f"{path}: not a Minari dataset folder (no data/metadata.json)")
+        return minari.MinariDataset(data)
+    assert dataset_id is not None
+    local = set(minari.list_local_datasets())
+    if dataset_id not in local and not download:
+        root = os.environ.get("MINARI_DATASETS_PATH", "~/.minari/datasets")
+        raise SourceError(
+            f"Minari dataset {dataset_id!r} is not in the local root ({root}): pass --download "
+            f"to fetch it, or run `minari download {dataset_id}` on a machine with a network"
+        )
+    try:
+        return minari.load_dataset(dataset_id, download=download)
+    except Exception as exc:  # the server, the network, or a bad id: all end the same way
+        raise SourceError(f"cannot load Minari dataset {dataset_id!r}: {exc}") from None
+
+
+def _obs_matrix(obs: Any, keys: Sequence[str] | None, origin: str) -> np.ndarray:
+    if isinstance(obs, dict):
+        if not keys:
+            raise SourceError(
+                f"{origin}: observations are a dict with keys {sorted(obs)}: list the ones to "
+                "use in the spec's `observation` field"
+            )
+        missing = [k for k in keys if k not in obs]
+        if missing:
+            raise SourceError(f"{origin}: observation key {missing[0]!r} not in {sorted(obs)}")
+        parts = [np.asarray(obs[k], dtype=np.float32).reshape(len(obs[k]), -1) for k in keys]
+        return np.concatenate(parts, axis=1)
+    if keys:
+        raise SourceError(f"{origin}: observations are not a dict; remove `observation` keys")
+    arr = np.asarray(obs, dtype=np.float32)
+    return arr.reshape(len(arr), -1)
+
+
+def _step_info(values: Any, t: int) -> np.ndarray:
+    """Step infos are stored with T + 1 entries (reset info first) or T; take the T after steps."""
+    arr = np.asarray(values)
+    return arr[1:] if len(arr) == t + 1 else arr
+
+
+def _oracle_infos(infos: dict, t: int) -> dict[str, np.ndarray]:
+    out: dict[str, np.ndarray] = {}
+    nested = infos.get("oracle")
+    if isinstance(nested, dict):
+        for k, v in nested.items():
+            out[k] = _step_info(v, t).astype(np.float32)
+    for k, v in infos.items():
+        if isinstance(k, str) and k.startswith("oracle/"):
+            out[k.removeprefix("oracle/")] = _step_info(v, t).astype(np.float32)
+    return out
+
+
+def read_episodes(
+    episodes: Iterable[Any],
+    keys: Sequence[str] | None,
+    position_key: str | None,
+    origin: str,
+) -> SourceData:
+    """Turn Minari episodes (T + 1 observations each) into episode-ordered columns."""
+    cols: dict[str, list[np.ndarray]] = {
+        k: [] for k in ("obs", "act", "nxt", "rew", "term", "trunc", "ep", "step", "pos")
+    }
+    oracle: dict[str, list[np.ndarray]] = {}
+    for ep in episodes:
+        t = len(ep.rewards)
+        if t == 0:
+            continue
+        full = _obs_matrix(ep.observations, keys, origin)
+        cols["obs"].append(full[:-1])
+        cols["nxt"].append(full[1:])
+        cols["act"].append(np.asarray(ep.actions, dtype=np.float32).reshape(t, -1))
+        cols["rew"].append(np.asarray(ep.rewards, dtype=np.float32))
+        cols["term"].append(np.asarray(ep.terminations, dtype=bool))
+        trunc = np.asarray(ep.truncations, dtype=bool).copy()
+        trunc[-1] |= not ep.terminations[-1]  # the stored episode ends here either way
+        cols["trunc"].append(trunc)
+        cols["ep"].append(np.full(t, ep.id, dtype=np.int64))
+        cols["step"].append(np.arange(t, dtype=np.int32))
+        if position_key is not None:
+            obs = ep.observations
+            if not isinstance(obs, dict) or position_key not in obs:
+                raise SourceError(f"{origin}: reward.position key {position_key!r} not in observations")
+            cols["pos"].append(np.asarray(obs[position_key], dtype=np.float32)[1:, :2])
+        for k, v in _oracle_infos(ep.infos or {}, t).items():
+            oracle.setdefault(k, []).append(v)
+    if not cols["rew"]:
+        raise SourceError(f"{origin}: no transitions")
+    n_eps = len(cols["rew"])
+    columns = Columns(
+        obs=np.concatenate(cols["obs"]),
+        actions=np.concatenate(cols["act"]),
+        next_obs=np.concatenate(cols["nxt"]),
+        rewards=np.concatenate(cols["rew"]),
+        terminals=np.concatenate(cols["term"]),
+        timeouts=np.concatenate(cols["trunc"]),
+        episodes=np.concatenate(cols["ep"]),
+        steps=np.concatenate(cols["step"]),
+    )
+    positions = np.concatenate(cols["pos"]) if cols["pos"] else None
+    oracle_arrays = {k: np.concatenate(v) for k, v in oracle.items() if len(v) == n_eps}
+    fp = fingerprint_arrays(columns.obs, columns.actions, columns.rewards, columns.episodes)
+    return SourceData(columns, positions, oracle_arrays, fp, origin)
+
+
+def read_minari(
+    dataset_id: str | None,
+    path: str | None,
+    keys: Sequence[str] | None,
+    position_key: str | None,
+    download: bool = False,
+) -> SourceData:
+    """Read a whole Minari dataset. See :func:`open_minari` for the arguments."""
+    ds = open_minari(dataset_id, path, download)
+    origin = path or dataset_id or "minari"
+    return read_episodes(ds.iterate_episodes(), keys, position_key, origin)

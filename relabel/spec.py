@@ -1,0 +1,372 @@
+"""The YAML spec: pydantic models, loading, and one-line error messages.
+
+A spec names a source of transitions, the tasks, how each row is given to a task (split), how
+rows are labelled for their own task (reward), which sharing policies to materialize, and where
+to write them. ``load_spec(path)`` validates everything that can be checked without reading the
+data, and raises :class:`relabel.errors.SpecError` as ``FILE: field.path: what is wrong``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import re
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from relabel.errors import SpecError
+
+_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+# --- sources -------------------------------------------------------------------------------
+
+
+class MinariSource(_Strict):
+    """A Minari dataset, by id in the local Minari root or by the path of its folder."""
+
+    kind: Literal["minari"]
+    dataset_id: str | None = None
+    path: str | None = None
+
+    @model_validator(mode="after")
+    def _one_of(self) -> MinariSource:
+        if (self.dataset_id is None) == (self.path is None):
+            raise ValueError("give exactly one of dataset_id or path")
+        return self
+
+
+class HDF5Source(_Strict):
+    """A D4RL-style flat HDF5 file: observations, actions, rewards, terminals, timeouts."""
+
+    kind: Literal["hdf5"]
+    path: str
+
+
+class GenerateSource(_Strict):
+    """A built-in dataset generated locally and cached (see ``relabel generate --help``)."""
+
+    kind: Literal["generate"]
+    generator: Literal["pointmaze", "metaworld", "antmaze-shaped"]
+    params: dict[str, str | int | float] = Field(default_factory=dict)
+    cache: str | None = None
+
+
+Source = Annotated[MinariSource | HDF5Source | GenerateSource, Field(discriminator="kind")]
+
+
+# --- tasks, rewards, splits ------------------------------------------------------------------
+
+
+class Task(_Strict):
+    """One task: a name, a goal for goal tasks, and its own source for ``per_source`` splits."""
+
+    name: str
+    goal: list[float] | None = None
+    source: Source | None = None
+
+    @field_validator("name")
+    @classmethod
+    def _name_ok(cls, v: str) -> str:
+        if not _NAME.match(v):
+            raise ValueError(f"{v!r} is not a valid task name (letters, digits, '-', '_', '.')")
+        return v
+
+    @field_validator("goal")
+    @classmethod
+    def _goal_2d(cls, v: list[float] | None) -> list[float] | None:
+        if v is not None and len(v) != 2:
+            raise ValueError(f"expected 2 numbers, got {len(v)}")
+        return v
+
+
+class GoalReached(_Strict):
+    """Binary reward: 1 when the achieved position after the step is within ``radius`` of the goal.
+
+    ``position`` says where the achieved position is: a dict-observation key (Minari sources,
+    e.g. ``achieved_goal``) or ``[start, stop]`` columns of the concatenated observation (flat
+    files, e.g. ``[0, 2]`` for D4RL AntMaze's x, y).
+    """
+
+    kind: Literal["goal_reached"]
+    radius: float = Field(gt=0)
+    terminate_on_success: bool = True
+    position: str | list[int] = "achieved_goal"
+
+    @field_validator("position")
+    @classmethod
+    def _slice_ok(cls, v: str | list[int]) -> str | list[int]:
+        if isinstance(v, list) and (len(v) != 2 or not 0 <= v[0] < v[1] or v[1] - v[0] != 2):
+            raise ValueError("expected [start, stop] with stop - start == 2")
+        return v
+
+
+class FromSource(_Strict):
+    """The source's own reward, which is the label for the task whose data the row is."""
+
+    kind: Literal["from_source"]
+
+
+Reward = Annotated[GoalReached | FromSource, Field(discriminator="kind")]
+
+
+class RandomChunks(_Strict):
+    """Undirected split: cut episode-ordered rows into ``n_chunks`` equal chunks, each to a task.
+
+    Chunks are dealt in a seeded random order so every task gets ``n_chunks / n_tasks`` of them
+    (up to one), which keeps the split random but never leaves a task with no data.
+    """
+
+    kind: Literal["random_chunks"]
+    n_chunks: int = Field(gt=0)
+    seed: int = 0
+
+
+class NearestGoal(_Strict):
+    """Directed split: each episode goes to the task whose goal is nearest its final position."""
+
+    kind: Literal["nearest_goal"]
+
+
+class PerSource(_Strict):
+    """Each task has its own ``source``; its rows are that task's data."""
+
+    kind: Literal["per_source"]
+
+
+Split = Annotated[RandomChunks | NearestGoal | PerSource, Field(discriminator="kind")]
+
+
+# --- sharing policies ------------------------------------------------------------------------
+
+
+class NoSharing(_Strict):
+    kind: Literal["none"]
+
+
+class ShareAll(_Strict):
+    kind: Literal["all"]
+
+
+class ShareUDS(_Strict):
+    kind: Literal["uds"]
+
+
+class _Conservative(_Strict):
+    """Critic-weighted sharing: weight = sigmoid((Q(shared) - P_k(Q(own))) / tau)."""
+
+    percentile: float = Field(default=50.0, ge=0, le=100)
+    tau_min: float = Field(default=1.0, gt=0)
+    tau_max: float | None = 50.0
+    tau_decay: float = Field(default=0.995, gt=0, lt=1)
+    weight_own_prob: float = Field(default=0.0, ge=0, le=1)
+
+    @model_validator(mode="after")
+    def _tau_range(self) -> _Conservative:
+        if self.tau_max is not None and self.tau_max < self.tau_min:
+            raise ValueError(f"tau_max ({self.tau_max}) is below tau_min ({self.tau_min})")
+        return self
+
+
+class ShareCDS(_Conservative):
+    kind: Literal["cds"]
+
+
+class ShareCUDS(_Conservative):
+    kind: Literal["cuds"]
+
+
+Policy = Annotated[
+    NoSharing | ShareAll | ShareUDS | ShareCDS | ShareCUDS, Field(discriminator="kind")
+]
+ORACLE_POLICIES = frozenset({"all", "cds"})
+
+
+# --- output and evaluation -------------------------------------------------------------------
+
+
+class Output(_Strict):
+    dir: str
+    formats: list[Literal["parquet", "hdf5", "minari"]] = Field(default_factory=lambda: ["parquet"])
+    minari_root: str | None = None
+
+    @field_validator("formats")
+    @classmethod
+    def _formats_ok(cls, v: list[str]) -> list[str]:
+        if not v:
+            raise ValueError("name at least one format")
+        if "parquet" not in v:
+            raise ValueError("parquet is required: it is the format the other formats export from")
+        return v
+
+
+class MazeEvaluation(_Strict):
+    """Roll out in a gymnasium-robotics maze with the task's goal fixed."""
+
+    kind: Literal["maze"]
+    env_id: str
+    max_episode_steps: int = Field(default=600, gt=0)
+    episodes: int = Field(default=50, gt=0)
+    seed: int = 0
+
+
+class MetaWorldEvaluation(_Strict):
+    """Roll out in each task's Meta-World v3 environment; success is the simulator's check."""
+
+    kind: Literal["metaworld"]
+    envs: dict[str, str]
+    max_episode_steps: int = Field(default=200, gt=0)
+    episodes: int = Field(default=50, gt=0)
+    seed: int = 0
+
+
+Evaluation = Annotated[MazeEvaluation | MetaWorldEvaluation, Field(discriminator="kind")]
+
+
+# --- the spec --------------------------------------------------------------------------------
+
+
+class Spec(_Strict):
+    """A whole spec file. See the README's spec reference for every field."""
+
+    name: str
+    source: Source | None = None
+    observation: list[str] | None = None
+    tasks: list[Task] = Field(min_length=1)
+    reward: Reward
+    split: Split
+    sharing: list[Policy] = Field(min_length=1)
+    output: Output
+    evaluation: Evaluation | None = None
+
+    @model_validator(mode="after")
+    def _cross_fields(self) -> Spec:
+        names = [t.name for t in self.tasks]
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise _FieldError("tasks", f"duplicate task name {dup[0]!r}")
+        kinds = [p.kind for p in self.sharing]
+        dupk = sorted({k for k in kinds if kinds.count(k) > 1})
+        if dupk:
+            raise _FieldError("sharing", f"policy {dupk[0]!r} listed twice")
+        self._check_sources()
+        if isinstance(self.reward, GoalReached) or isinstance(self.split, NearestGoal):
+            for i, task in enumerate(self.tasks):
+                if task.goal is None:
+                    raise _FieldError(f"tasks[{i}].goal", "missing: this reward/split needs goals")
+        if isinstance(self.evaluation, MetaWorldEvaluation):
+            missing = [n for n in names if n not in self.evaluation.envs]
+            if missing:
+                raise _FieldError("evaluation.envs", f"no environment for task {missing[0]!r}")
+        return self
+
+    def _check_sources(self) -> None:
+        per_source = isinstance(self.split, PerSource)
+        if per_source and self.source is not None:
+            raise _FieldError("source", "a per_source split takes sources under each task")
+        if not per_source and self.source is None:
+            raise _FieldError("source", "missing")
+        for i, task in enumerate(self.tasks):
+            if per_source and task.source is None:
+                raise _FieldError(f"tasks[{i}].source", "missing: the split is per_source")
+            if not per_source and task.source is not None:
+                raise _FieldError(f"tasks[{i}].source", "only a per_source split takes task sources")
+
+    @property
+    def task_names(self) -> list[str]:
+        return [t.name for t in self.tasks]
+
+    def policy(self, kind: str) -> Policy:
+        for p in self.sharing:
+            if p.kind == kind:
+                return p
+        raise KeyError(kind)
+
+    def content_hash(self) -> str:
+        """sha256 of everything that decides the data (the output section does not)."""
+        body = self.model_dump(mode="json", exclude={"output"})
+        return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
+
+
+class _FieldError(ValueError):
+    """A cross-field error that knows its own field path."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(message)
+        self.field = field
+        self.message = message
+
+
+_TAGS = {
+    "minari", "hdf5", "generate", "goal_reached", "from_source", "random_chunks",
+    "nearest_goal", "per_source", "none", "all", "uds", "cds", "cuds", "maze", "metaworld",
+}  # fmt: skip
+
+
+def _field_path(loc: tuple[int | str, ...]) -> str:
+    out = ""
+    for i, part in enumerate(loc):
+        # Discriminated unions add the tag to the location; the user never wrote it.
+        if isinstance(part, str) and part in _TAGS and i > 0:
+            continue
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            out += ("." if out else "") + part
+    return out
+
+
+def _message(err: Any) -> str:
+    kind, msg = err["type"], err["msg"]
+    if kind == "missing":
+        return "missing"
+    if kind == "extra_forbidden":
+        return "unknown field"
+    if kind == "union_tag_invalid":
+        ctx = err.get("ctx", {})
+        return f"unknown kind {ctx.get('tag')!r} (expected one of {ctx.get('expected_tags')})"
+    if kind == "union_tag_not_found":
+        return "missing kind"
+    msg = str(msg).removeprefix("Value error, ")
+    return msg.replace("Input should be", "should be", 1)
+
+
+def parse_spec(data: Any, path: str = "<spec>") -> Spec:
+    """Validate an already-parsed spec mapping; errors name ``path`` and the field."""
+    if not isinstance(data, dict):
+        raise SpecError(path, "", "expected a mapping at the top level")
+    try:
+        return Spec.model_validate(data)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        cause = err.get("ctx", {}).get("error")
+        if isinstance(cause, _FieldError):
+            raise SpecError(path, cause.field, cause.message) from None
+        raise SpecError(path, _field_path(tuple(err["loc"])), _message(err)) from None
+
+
+def load_spec(path: str | Path) -> Spec:
+    """Read and validate a YAML spec file.
+
+    Raises:
+        SpecError: the file is missing, is not YAML, or does not validate.
+    """
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as exc:
+        raise SpecError(str(path), "", f"cannot read: {exc.strerror}") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"line {mark.line + 1}: " if mark is not None else ""
+        raise SpecError(str(path), "", f"invalid YAML: {where}{getattr(exc, 'problem', exc)}") from None
+    return parse_spec(data, str(path))

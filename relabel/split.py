@@ -1,0 +1,53 @@
+"""Task assignment: which task's data each source row is."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from relabel.errors import SourceError
+
+
+def split_random_chunks(n_rows: int, n_chunks: int, n_tasks: int, seed: int) -> np.ndarray:
+    """Undirected split (CDS protocol): equal chunks of episode-ordered rows, dealt to tasks.
+
+    Chunk c covers rows ``[bounds[c], bounds[c + 1])`` with ``bounds = linspace(0, n, n_chunks + 1)``.
+    The chunk-to-task deal is a seeded permutation of ``0, 1, ..., n_tasks - 1, 0, 1, ...`` so
+    each task gets ``n_chunks // n_tasks`` or one more chunk.
+
+    Returns:
+        (n_rows,) int16 task index of each row.
+    """
+    if n_chunks > n_rows:
+        raise SourceError(f"split.n_chunks ({n_chunks}) exceeds the source's {n_rows} rows")
+    if n_chunks < n_tasks:
+        raise SourceError(f"split.n_chunks ({n_chunks}) is fewer than the {n_tasks} tasks")
+    rng = np.random.default_rng(seed)
+    deal = rng.permutation(np.arange(n_chunks) % n_tasks).astype(np.int16)
+    bounds = np.linspace(0, n_rows, n_chunks + 1).astype(np.int64)
+    return np.repeat(deal, np.diff(bounds))
+
+
+def split_nearest_goal(
+    episodes: np.ndarray, positions: np.ndarray, goals: np.ndarray
+) -> np.ndarray:
+    """Directed split: each episode to the goal nearest its final achieved position.
+
+    Args:
+        episodes: (n,) int64 episode id per row, episode-ordered.
+        positions: (n, 2) achieved position after each row's step.
+        goals: (n_tasks, 2) task goals.
+    """
+    ends = np.flatnonzero(np.r_[episodes[1:] != episodes[:-1], True])
+    finals = positions[ends]  # (n_episodes, 2)
+    dist = np.linalg.norm(finals[:, None, :] - goals[None, :, :], axis=-1)
+    per_episode = dist.argmin(axis=1).astype(np.int16)
+    lengths = np.diff(np.r_[-1, ends])
+    return np.repeat(per_episode, lengths)
+
+
+def check_covering(tasks: np.ndarray, names: list[str]) -> None:
+    """Every task must own at least one row, or its effective dataset has nothing of its own."""
+    counts = np.bincount(tasks.astype(np.int64), minlength=len(names))
+    for name, c in zip(names, counts, strict=True):
+        if c == 0:
+            raise SourceError(f"split: task {name!r} got no rows; use more chunks or other goals")

@@ -1,0 +1,138 @@
+"""The transitions table: one row per transition, episode-ordered, as an Arrow table.
+
+How rows line up with an episode of T steps (Minari stores T + 1 observations)::
+
+    step t    :   0     1    ...   T-1
+    obs       :   o0    o1   ...   o(T-1)
+    action    :   a0    a1   ...   a(T-1)
+    next_obs  :   o1    o2   ...   oT          <- never taken from another episode
+    reward    :   r0    r1   ...   r(T-1)      <- label for the row's own task only
+    terminal  :   .     .    ...   term(T-1)   <- set where the episode terminated
+    timeout   :   .     .    ...   trunc(T-1)  <- set where it was cut off
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pyarrow as pa
+
+FORMAT_VERSION = 1
+
+
+def vector_type(dim: int) -> pa.DataType:
+    return pa.list_(pa.float32(), dim)
+
+
+def transitions_schema(obs_dim: int, act_dim: int, n_tasks: int | None = None) -> pa.Schema:
+    """Schema of the source transitions table; ``n_tasks`` adds the oracle column."""
+    fields = [
+        pa.field("obs", vector_type(obs_dim)),
+        pa.field("action", vector_type(act_dim)),
+        pa.field("next_obs", vector_type(obs_dim)),
+        pa.field("reward", pa.float32()),
+        pa.field("terminal", pa.bool_()),
+        pa.field("timeout", pa.bool_()),
+        pa.field("episode", pa.int64()),
+        pa.field("step", pa.int32()),
+        pa.field("task", pa.int16()),
+    ]
+    if n_tasks is not None:
+        fields.append(pa.field("oracle_reward", vector_type(n_tasks)))
+    return pa.schema(fields)
+
+
+def effective_schema(obs_dim: int, act_dim: int) -> pa.Schema:
+    """Schema of one task's effective dataset as the writers write it (see docs/CONTRACTS.md)."""
+    return pa.schema(
+        [
+            pa.field("obs", vector_type(obs_dim)),
+            pa.field("action", vector_type(act_dim)),
+            pa.field("next_obs", vector_type(obs_dim)),
+            pa.field("reward", pa.float32()),
+            pa.field("terminal", pa.bool_()),
+            pa.field("timeout", pa.bool_()),
+            pa.field("weight", pa.float32()),
+            pa.field("shared", pa.bool_()),
+            pa.field("source_task", pa.int16()),
+            pa.field("episode", pa.int64()),
+            pa.field("step", pa.int32()),
+            pa.field("row", pa.int64()),
+        ]
+    )
+
+
+def vectors(values: np.ndarray) -> pa.FixedSizeListArray:
+    """(n, d) float array -> fixed_size_list<float32>[d] without a per-row copy."""
+    flat = np.ascontiguousarray(values, dtype=np.float32).reshape(-1)
+    return pa.FixedSizeListArray.from_arrays(pa.array(flat), values.shape[1])
+
+
+def to_matrix(column: pa.ChunkedArray | pa.Array) -> np.ndarray:
+    """fixed_size_list<float32>[d] column -> (n, d) float32 array."""
+    if isinstance(column, pa.ChunkedArray):
+        column = column.combine_chunks()
+    dim = column.type.list_size
+    return column.flatten().to_numpy(zero_copy_only=False).reshape(-1, dim)
+
+
+@dataclass(frozen=True)
+class Columns:
+    """Numpy columns of a source table, before they become Arrow."""
+
+    obs: np.ndarray  # (n, obs_dim) float32
+    actions: np.ndarray  # (n, act_dim) float32
+    next_obs: np.ndarray  # (n, obs_dim) float32
+    rewards: np.ndarray  # (n,) float32
+    terminals: np.ndarray  # (n,) bool
+    timeouts: np.ndarray  # (n,) bool
+    episodes: np.ndarray  # (n,) int64
+    steps: np.ndarray  # (n,) int32
+
+
+def make_table(cols: Columns, tasks: np.ndarray, oracle: np.ndarray | None = None) -> pa.Table:
+    """Assemble the transitions table; ``tasks`` (n,) int16, ``oracle`` (n, n_tasks) float32."""
+    obs_dim, act_dim = cols.obs.shape[1], cols.actions.shape[1]
+    arrays = [
+        vectors(cols.obs),
+        vectors(cols.actions),
+        vectors(cols.next_obs),
+        pa.array(cols.rewards.astype(np.float32, copy=False)),
+        pa.array(cols.terminals.astype(bool, copy=False)),
+        pa.array(cols.timeouts.astype(bool, copy=False)),
+        pa.array(cols.episodes.astype(np.int64, copy=False)),
+        pa.array(cols.steps.astype(np.int32, copy=False)),
+        pa.array(tasks.astype(np.int16, copy=False)),
+    ]
+    n_tasks = None
+    if oracle is not None:
+        n_tasks = oracle.shape[1]
+        arrays.append(vectors(oracle))
+    return pa.Table.from_arrays(arrays, schema=transitions_schema(obs_dim, act_dim, n_tasks))
+
+
+def column(table: pa.Table, name: str) -> np.ndarray:
+    """A scalar column as numpy (bool columns come back as bool arrays)."""
+    return table.column(name).to_numpy()
+
+
+def episode_ends(episodes: np.ndarray) -> np.ndarray:
+    """(n,) bool: True on the last row of every episode run."""
+    ends = np.ones(len(episodes), dtype=bool)
+    if len(episodes) > 1:
+        ends[:-1] = episodes[1:] != episodes[:-1]
+    return ends
+
+
+def segment_ends(rows: np.ndarray, episodes: np.ndarray) -> np.ndarray:
+    """(m,) bool for an effective row list: True where the next row does not continue this one.
+
+    ``rows`` are source row indices in write order; ``episodes`` the source episode ids of those
+    rows. A row continues into the next only when the next is the very next source row of the
+    same episode, so readers that follow rows as episodes never join unrelated transitions.
+    """
+    ends = np.ones(len(rows), dtype=bool)
+    if len(rows) > 1:
+        ends[:-1] = (rows[1:] != rows[:-1] + 1) | (episodes[1:] != episodes[:-1])
+    return ends

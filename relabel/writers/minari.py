@@ -1,0 +1,100 @@
+"""One Minari dataset per (policy, task) under a Minari root, weights in step infos.
+
+Episodes are the contiguous segments of the effective dataset, also cut after every terminal
+row (Minari episodes end at termination). Step infos carry one entry per transition:
+``weight``, ``shared``, ``source_task`` and ``row``.
+"""
+
+from __future__ import annotations
+
+import os
+import uuid
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+from relabel.errors import MissingDependencyError
+from relabel.table import to_matrix
+from relabel.writers import discard, publish
+
+
+def minari_id(spec_name: str, policy: str, task: str) -> str:
+    return f"{spec_name}-{policy}-{task}-v0"
+
+
+class MinariWriter:
+    """Collect one task's rows, then write them as a Minari dataset on close."""
+
+    def __init__(self, root: Path, dataset_id: str, description: str = ""):
+        self.root = root
+        self.dataset_id = dataset_id
+        self.description = description
+        self._batches: list[pa.RecordBatch] = []
+
+    def write(self, batch: pa.RecordBatch) -> None:
+        self._batches.append(batch)
+
+    def abort(self) -> None:
+        self._batches = []
+
+    def close(self) -> None:
+        try:
+            import gymnasium as gym
+            import minari
+            from minari.data_collector import EpisodeBuffer
+        except ImportError:
+            raise MissingDependencyError("minari", "'minari[hdf5]'") from None
+        table = pa.Table.from_batches(self._batches)
+        self._batches = []
+        buffers = list(_episodes(table, EpisodeBuffer))
+        obs_dim = table.schema.field("obs").type.list_size
+        act_dim = table.schema.field("action").type.list_size
+        tmp_root = self.root / f".tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        tmp_root.mkdir(parents=True)
+        old = os.environ.get("MINARI_DATASETS_PATH")
+        os.environ["MINARI_DATASETS_PATH"] = str(tmp_root)
+        try:
+            with warnings.catch_warnings():
+                # Minari asks for author and permalink metadata that a relabelled export lacks.
+                warnings.simplefilter("ignore", UserWarning)
+                minari.create_dataset_from_buffers(
+                    self.dataset_id,
+                    buffers,
+                    observation_space=gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32),
+                    action_space=gym.spaces.Box(-1.0, 1.0, (act_dim,), np.float32),
+                    algorithm_name="relabel",
+                    description=self.description or f"relabel effective dataset {self.dataset_id}",
+                    data_format="hdf5",
+                )
+                publish(tmp_root / self.dataset_id, self.root / self.dataset_id)
+        finally:
+            if old is None:
+                os.environ.pop("MINARI_DATASETS_PATH", None)
+            else:
+                os.environ["MINARI_DATASETS_PATH"] = old
+            discard(tmp_root)
+
+
+def _episodes(table: pa.Table, buffer_cls):  # type: ignore[no-untyped-def]
+    obs = to_matrix(table.column("obs"))
+    nxt = to_matrix(table.column("next_obs"))
+    act = to_matrix(table.column("action"))
+    cols = {n: table.column(n).to_numpy() for n in
+            ("reward", "terminal", "timeout", "weight", "shared", "source_task", "row")}
+    ends = np.flatnonzero(cols["terminal"] | cols["timeout"])
+    start = 0
+    for k, end in enumerate(ends):
+        sl = slice(start, end + 1)
+        yield buffer_cls(
+            id=k,
+            observations=np.concatenate([obs[sl], nxt[end : end + 1]]),
+            actions=act[sl],
+            rewards=cols["reward"][sl],
+            terminations=cols["terminal"][sl],
+            truncations=cols["timeout"][sl] & ~cols["terminal"][sl],
+            infos={"weight": cols["weight"][sl], "shared": cols["shared"][sl],
+                   "source_task": cols["source_task"][sl], "row": cols["row"][sl]},
+        )
+        start = end + 1

@@ -1,0 +1,45 @@
+"""OUT/<policy>/<task>.parquet: full rows, readable by pyarrow, pandas or polars alone."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from relabel.writers import discard, publish, temp_name
+
+
+class ParquetWriter:
+    """Stream batches into one Parquet file; publish on close."""
+
+    def __init__(self, path: Path, schema: pa.Schema, metadata: dict[str, str] | None = None):
+        self.path = path
+        self.tmp = temp_name(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if metadata:
+            schema = schema.with_metadata({k.encode(): v.encode() for k, v in metadata.items()})
+        self._writer = pq.ParquetWriter(self.tmp, schema, compression="zstd")
+
+    def write(self, batch: pa.RecordBatch) -> None:
+        self._writer.write_batch(batch)
+
+    def close(self) -> None:
+        self._writer.close()
+        publish(self.tmp, self.path)
+
+    def abort(self) -> None:
+        self._writer.close()
+        discard(self.tmp)
+
+
+def write_parquet(path: Path, table: pa.Table) -> None:
+    """Write a whole table atomically (small files: round weights, exports)."""
+    tmp = temp_name(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        pq.write_table(table, tmp, compression="zstd")
+    except BaseException:
+        discard(tmp)
+        raise
+    publish(tmp, path)
