@@ -1,0 +1,40 @@
+# Meta-World door/drawer, 4 tasks, following the CDS/UDS paper's protocol.
+#
+# door-open and drawer-close get large medium-quality data, door-close and drawer-open small expert
+# data. The paper's large sets are 152k-transition replay buffers of an online learner; without one
+# here, "medium" is the scripted policy with a random-action probability falling from 1 to 0 across
+# episodes, a replay-like mixture from poor to good behaviour. Sizes: 150k (750 episodes) for the
+# large sets, close to the paper and ~1 minute each to generate at ~2.5k steps/s; 2k (10 episodes)
+# for the expert sets, as in the paper. Episodes are 200 steps and do not end at success.
+# Rewards are binary success from the simulator's own check. The oracle (for `all` and `cds` only)
+# is the sibling task's success check on the same object (door-open/close, drawer-open/close);
+# tasks in a different scene have oracle 0.
+name: metaworld-door-drawer
+tasks:
+  - name: door-open
+    source: {kind: generate, generator: metaworld,
+             params: {task: door-open, quality: medium, transitions: 150000, seed: 0}}
+  - name: door-close
+    source: {kind: generate, generator: metaworld,
+             params: {task: door-close, quality: expert, transitions: 2000, seed: 0}}
+  - name: drawer-open
+    source: {kind: generate, generator: metaworld,
+             params: {task: drawer-open, quality: expert, transitions: 2000, seed: 0}}
+  - name: drawer-close
+    source: {kind: generate, generator: metaworld,
+             params: {task: drawer-close, quality: medium, transitions: 150000, seed: 0}}
+reward: {kind: from_source}
+split: {kind: per_source}
+sharing:
+  - {kind: none}
+  - {kind: all}
+  - {kind: uds}
+  - {kind: cds, percentile: 50, tau_min: 1, tau_max: 50}
+  - {kind: cuds, percentile: 50, tau_min: 1, tau_max: 50}
+output: {dir: runs/metaworld_door_drawer, formats: [parquet, hdf5]}
+evaluation:
+  kind: metaworld
+  envs: {door-open: door-open-v3, door-close: door-close-v3, drawer-open: drawer-open-v3,
+         drawer-close: drawer-close-v3}
+  max_episode_steps: 200
+  episodes: 50
