@@ -14,19 +14,20 @@ def check_params(
     *,
     choices: Mapping[str, tuple[str, ...]] | None = None,
     positive_ints: Iterable[str] = (),
-    ints: Iterable[str] = (),
+    nonnegative_ints: Iterable[str] = (),
     nonnegative_floats: Iterable[str] = (),
     defaults: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Return ``params`` with defaults filled in, every value checked and normalised.
 
-    Every name in ``choices``, ``positive_ints``, ``ints`` and ``nonnegative_floats`` is a known
-    parameter; those without a default are required. Unknown names are an error.
+    Every name in ``choices``, ``positive_ints``, ``nonnegative_ints`` and ``nonnegative_floats``
+    is a known parameter; those without a default are required. Unknown names are an error.
     """
     if not isinstance(params, Mapping):
         raise ValueError(f"{generator}: parameters must be a mapping, got {type(params).__name__}")
     choices, defaults = choices or {}, defaults or {}
-    positive_ints, ints, floats = tuple(positive_ints), tuple(ints), tuple(nonnegative_floats)
+    positive_ints, ints = tuple(positive_ints), tuple(nonnegative_ints)
+    floats = tuple(nonnegative_floats)
     known = (*choices, *positive_ints, *ints, *floats)
     unknown = sorted(set(params) - set(known))
     if unknown:
@@ -47,6 +48,8 @@ def check_params(
         value = _as_int(generator, name, merged[name])
         if name in positive_ints and value <= 0:
             raise ValueError(f"{generator}: {name} must be a positive integer, got {value}")
+        if value < 0:
+            raise ValueError(f"{generator}: {name} must be an integer >= 0, got {value}")
         out[name] = value
     for name in floats:
         value = merged[name]

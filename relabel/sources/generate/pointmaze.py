@@ -170,7 +170,7 @@ def generate_pointmaze(
             buffers.append(episodes.run(n))
             advance(n)
     return write_minari_dataset(
-        root=root if root is not None else _default_minari_root(),
+        root=root,
         dataset_id=dataset_id(params),
         buffers=buffers,
         env_spec=episodes.env.spec,
@@ -192,13 +192,8 @@ def normalize_params(params: dict[str, Any]) -> dict[str, Any]:
         params,
         choices={"maze": tuple(ENV_IDS)},
         positive_ints=("transitions", "episode_steps"),
-        ints=("seed",),
+        nonnegative_ints=("seed",),
         nonnegative_floats=("noise",),
         defaults=DEFAULTS,
     )
 
-
-def _default_minari_root() -> Path:
-    from minari.storage.datasets_root_dir import get_dataset_path
-
-    return Path(get_dataset_path())

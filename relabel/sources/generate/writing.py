@@ -45,7 +45,7 @@ def episode_buffer(
         seed=seed,
         observations=observations,
         actions=actions,
-        rewards=np.asarray(rewards, dtype=np.float64),
+        rewards=np.asarray(rewards),
         terminations=np.asarray(terminations, dtype=bool),
         truncations=np.asarray(truncations, dtype=bool),
         infos=infos if infos is not None else {},
@@ -67,7 +67,7 @@ def minari_root(root: Path) -> Iterator[None]:
 
 
 def write_minari_dataset(
-    root: Path,
+    root: Path | None,
     dataset_id: str,
     buffers: list,
     env_spec,
@@ -76,9 +76,14 @@ def write_minari_dataset(
 ) -> Path:
     """Write ``buffers`` as Minari dataset ``dataset_id`` under Minari root ``root``.
 
-    Returns the dataset's data folder, the path ``minari.MinariDataset(path)`` accepts.
+    ``root=None`` means Minari's own default root. Returns the dataset's data folder, the path
+    ``minari.MinariDataset(path)`` accepts.
     """
     import minari
+    from minari.storage.datasets_root_dir import get_dataset_path
+
+    if root is None:
+        root = Path(get_dataset_path())
 
     with minari_root(root), warnings.catch_warnings():
         # Minari warns about every metadata field left empty (author e-mail, permalink...).
