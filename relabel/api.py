@@ -29,6 +29,7 @@ from relabel.writers.minari import MinariWriter, minari_id
 from relabel.writers.parquet import ParquetWriter
 
 MANIFEST = "manifest.json"
+RESCORED = ("cds", "cuds")
 BATCH_ROWS = 65536
 
 Progress = Callable[[int], None]  # advance by n rows
@@ -209,6 +210,8 @@ def write_policy(prep: Prepared, kind: str, out_dir: Path,
                     w.abort()
                 raise
             entry["tasks"][name] = task_stats(prep, plan, i)
+            if kind in RESCORED and prep.labels.oracle is not None:
+                write_oracle_file(out_dir, kind, name, prep.labels.oracle[plan.rows, i])
             entry["files"]["parquet"][name] = f"{kind}/{name}.parquet"
             if "minari" in formats:
                 entry["files"].setdefault("minari", {})[name] = str(
@@ -221,6 +224,26 @@ def write_policy(prep: Prepared, kind: str, out_dir: Path,
             h5.abort()
         raise
     return entry
+
+
+def write_oracle_file(out_dir: Path, kind: str, task: str, oracle: np.ndarray) -> None:
+    """Per-row true reward for diagnostics of rescored rounds; never read to make weights."""
+    from relabel.writers.parquet import write_parquet
+
+    table = pa.table({"oracle_reward": pa.array(oracle.astype(np.float32))})
+    write_parquet(out_dir / kind / "oracle" / f"{task}.parquet", table)
+
+
+def rescore(out: str | Path, policy: str, critic: str | Path, *, round: int | None = None,
+            steps: int = 1, progress: Callable[[str, int], Progress] | None = None
+            ) -> dict[str, Any]:
+    """Score every row of a cds/cuds build with a critic artifact and write a weights round.
+
+    See :mod:`relabel.scoring` for the weights and :mod:`relabel.rounds` for the files.
+    """
+    from relabel.rounds import rescore_policy
+
+    return rescore_policy(Path(out), policy, critic, round=round, steps=steps, progress=progress)
 
 
 def write_json(path: Path, obj: Any) -> None:

@@ -92,6 +92,25 @@ def inspect(out_dir: Annotated[Path, typer.Argument(help="A build folder.")]) ->
     _print_rounds(manifest)
 
 
+@app.command()
+def rescore(
+    out_dir: Annotated[Path, typer.Argument(help="A build folder.")],
+    policy: Annotated[str, typer.Option(help="cuds or cds.")],
+    critic: Annotated[Path, typer.Option(help="Critic artifact folder (critic.pt + critic.json).")],
+    round: Annotated[int | None, typer.Option("--round", help="Round to write (default: next).")] = None,
+    steps: Annotated[int, typer.Option(help="Training steps since the previous round (for tau).")] = 1,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q")] = False,
+) -> None:
+    """CUDS/CDS weights of every row from a checkpointed critic, as a new round."""
+    from relabel import api
+
+    with errors(), row_progress(quiet) as progress:
+        record = api.rescore(out_dir, policy, critic, round=round, steps=steps, progress=progress)
+    with errors():
+        manifest = api.read_manifest(out_dir)
+    _print_rounds({"policies": {policy: {"rounds": [record]}}, "tasks": manifest["tasks"]})
+
+
 def _fmt(v: Any, pct: bool = False) -> str:
     if v is None:
         return "-"

@@ -59,12 +59,14 @@ def make_pointmaze_env(maze: str, episode_steps: int = 1000):
 def direct_step(model, data, ax: float, ay: float) -> None:
     """One PointEnv step on the raw MuJoCo model: what ``env.step((ax, ay))`` does to the state.
 
-    ``ax``/``ay`` must already lie in [-1, 1]. PointEnv's ``set_state`` also calls ``mj_forward``
-    after clipping the velocity; ``mj_step`` recomputes the same quantities, so it is skipped.
+    ``ax``/``ay`` must already lie in [-1, 1]. The ``mj_forward`` after the velocity clip is
+    PointEnv's ``set_state``: leaving it out changes contact results in the last digits.
+    (``mj_rnePostConstraint`` only fills force read-outs nothing here uses, so it is skipped.)
     """
     import mujoco
 
     np.clip(data.qvel, -VELOCITY_LIMIT, VELOCITY_LIMIT, out=data.qvel)
+    mujoco.mj_forward(model, data)
     data.ctrl[0] = ax
     data.ctrl[1] = ay
     mujoco.mj_step(model, data)

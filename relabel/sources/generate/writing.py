@@ -102,10 +102,11 @@ def write_minari_dataset(
 
 @contextlib.contextmanager
 def progress_bar(description: str, total: int, enabled: bool) -> Iterator[Any]:
-    """A rich progress bar over ``total`` transitions; yields ``advance(n)``."""
+    """A rich progress bar (on stderr) over ``total`` transitions; yields ``advance(n)``."""
     if not enabled:
         yield lambda n: None
         return
+    from rich.console import Console
     from rich.progress import (
         BarColumn,
         MofNCompleteColumn,
@@ -122,7 +123,7 @@ def progress_bar(description: str, total: int, enabled: bool) -> Iterator[Any]:
         TimeElapsedColumn(),
         TimeRemainingColumn(),
     )
-    with Progress(*columns, transient=False) as bar:
+    with Progress(*columns, console=Console(stderr=True), transient=False) as bar:
         task = bar.add_task(description, total=total)
         yield lambda n: bar.advance(task, n)
 

@@ -1,0 +1,97 @@
+"""``relabel generate``: make a built-in dataset locally, cached, and print its path."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+
+generate_app = typer.Typer(
+    help="Generate a built-in dataset locally (cached by parameters) and print its path.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+_err = Console(stderr=True)
+
+Transitions = Annotated[int, typer.Option(help="Total transitions to generate.")]
+Seed = Annotated[int, typer.Option(help="Seed; the same seed gives the same data.")]
+Cache = Annotated[
+    Path | None,
+    typer.Option(help="Cache root (default: $RELABEL_CACHE or ~/.cache/relabel)."),
+]
+Quiet = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.")]
+
+
+def _run(generator: str, params: dict[str, Any], cache: Path | None, quiet: bool) -> None:
+    from relabel.sources.generate.cache import ensure_dataset
+
+    try:
+        path = ensure_dataset(generator, params, cache_root=cache, progress=not quiet)
+    except ValueError as exc:
+        _err.print(f"[red]error:[/red] {exc}", highlight=False, soft_wrap=True)
+        raise typer.Exit(2) from None
+    except KeyboardInterrupt:
+        _err.print("interrupted: nothing incomplete was left under a final name")
+        raise typer.Exit(130) from None
+    typer.echo(str(path))
+
+
+@generate_app.command("pointmaze")
+def pointmaze(
+    maze: Annotated[str, typer.Option(help="umaze, medium or large.")] = "medium",
+    transitions: Transitions = 1_000_000,
+    seed: Seed = 0,
+    noise: Annotated[
+        float,
+        typer.Option(help="Std of Gaussian action noise, in action units (actions lie in [-1, 1])."),
+    ] = 0.5,
+    episode_steps: Annotated[int, typer.Option(help="Steps per episode (timeouts).")] = 1000,
+    cache: Cache = None,
+    quiet: Quiet = False,
+) -> None:
+    """PointMaze play data: BFS waypoints, PD controller, noisy actions (D4RL maze2d style)."""
+    params = {"maze": maze, "transitions": transitions, "seed": seed, "noise": noise,
+              "episode_steps": episode_steps}
+    _run("pointmaze", params, cache, quiet)
+
+
+@generate_app.command("metaworld")
+def metaworld(
+    task: Annotated[
+        str, typer.Option(help="door-open, door-close, drawer-open or drawer-close.")
+    ] = "door-open",
+    quality: Annotated[
+        str,
+        typer.Option(help="expert (scripted policy) or medium (random-action mixture falling "
+                          "from 1 to 0 across episodes)."),
+    ] = "expert",
+    transitions: Transitions = 2000,
+    seed: Seed = 0,
+    cache: Cache = None,
+    quiet: Quiet = False,
+) -> None:
+    """Meta-World v3 door/drawer data in 200-step episodes, binary success rewards."""
+    params = {"task": task, "quality": quality, "transitions": transitions, "seed": seed}
+    _run("metaworld", params, cache, quiet)
+
+
+@generate_app.command("antmaze-shaped")
+def antmaze_shaped(
+    maze: Annotated[str, typer.Option(help="medium or large.")] = "medium",
+    transitions: Transitions = 10_000,
+    seed: Seed = 0,
+    episode_steps: Annotated[int, typer.Option(help="Steps per episode (timeouts).")] = 1000,
+    cache: Cache = None,
+    quiet: Quiet = False,
+) -> None:
+    """Small AntMaze data with D4RL/antmaze's keys and shapes, from random actions.
+
+    Shape-compatible TEST data only, not a substitute for D4RL: use D4RL/antmaze through
+    Minari for experiments.
+    """
+    params = {"maze": maze, "transitions": transitions, "seed": seed,
+              "episode_steps": episode_steps}
+    _run("antmaze-shaped", params, cache, quiet)

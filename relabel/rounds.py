@@ -1,0 +1,141 @@
+"""Rescoring rounds of a cds/cuds build: ``OUT/<policy>/rounds/<k>/<task>.parquet``.
+
+A round file holds weights only, one row per row of the task's round-0 Parquet file and in the
+same order: ``weight``, ``weight_scored``, ``q`` and ``delta`` (float32). A round is written into
+a temporary folder and renamed when every task is scored, then listed in the manifest; an
+interrupted rescore leaves earlier rounds as they were.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from relabel.errors import OutputError
+from relabel.scoring import SCORE_BATCH, TauState, conservative_weights, load_critic, score_rows, weight_summary
+from relabel.table import to_matrix
+from relabel.writers.parquet import write_parquet
+
+RESCORED = ("cds", "cuds")
+
+
+def round_dir(out: Path, policy: str, k: int) -> Path:
+    return out / policy / "rounds" / str(k)
+
+
+def latest_round(manifest: dict[str, Any], policy: str) -> int:
+    rounds = manifest["policies"][policy].get("rounds") or []
+    return max((r["round"] for r in rounds), default=0)
+
+
+def _obs_action_batches(path: Path, batch_rows: int) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    pf = pq.ParquetFile(path)
+    for batch in pf.iter_batches(batch_size=batch_rows, columns=["obs", "action"]):
+        yield to_matrix(batch.column(0)), to_matrix(batch.column(1))
+
+
+def _policy_params(manifest: dict[str, Any], policy: str) -> dict[str, Any]:
+    for p in manifest["spec"]["sharing"]:
+        if p["kind"] == policy:
+            return p
+    raise OutputError(f"spec in the manifest has no sharing entry {policy!r}")
+
+
+def _check_critic(critic: Any, manifest: dict[str, Any], path: str | Path) -> None:
+    if critic.obs_dim != manifest["obs_dim"] or critic.act_dim != manifest["act_dim"]:
+        raise OutputError(
+            f"{path}: critic takes obs {critic.obs_dim} / action {critic.act_dim}, the build has "
+            f"obs {manifest['obs_dim']} / action {manifest['act_dim']}"
+        )
+    if list(critic.tasks) != list(manifest["tasks"]):
+        raise OutputError(f"{path}: critic tasks {critic.tasks} differ from the build's {manifest['tasks']}")
+
+
+def rescore_policy(
+    out: Path,
+    policy: str,
+    critic_path: str | Path,
+    *,
+    round: int | None = None,
+    steps: int = 1,
+    progress: Callable[[str, int], Callable[[int], None]] | None = None,
+    batch_rows: int = SCORE_BATCH,
+) -> dict[str, Any]:
+    """Write round ``round`` (default: the next one) of ``policy`` and list it in the manifest."""
+    from relabel.api import MANIFEST, read_manifest, write_json
+
+    manifest = read_manifest(out)
+    if policy not in manifest["policies"]:
+        raise OutputError(f"{out}: policy {policy!r} was not built (built: {list(manifest['policies'])})")
+    if policy not in RESCORED:
+        raise OutputError(f"policy {policy!r} is not rescored: only {' and '.join(RESCORED)} are")
+    params = _policy_params(manifest, policy)
+    critic = load_critic(critic_path)
+    _check_critic(critic, manifest, critic_path)
+    entry = manifest["policies"][policy]
+    k = round if round is not None else latest_round(manifest, policy) + 1
+    if k < 1:
+        raise OutputError(f"--round {k}: rounds start at 1 (round 0 is the build itself)")
+    previous = {r["round"]: r for r in entry.get("rounds") or []}.get(k - 1)
+    final = round_dir(out, policy, k)
+    tmp = final.with_name(f".tmp-{k}-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tasks: dict[str, Any] = {}
+    try:
+        for i, name in enumerate(manifest["tasks"]):
+            path = out / entry["files"]["parquet"][name]
+            shared = pq.read_table(path, columns=["shared"]).column(0).to_numpy()
+            advance = progress(f"{policy}/{name} round {k}", len(shared)) if progress else None
+            batches = _obs_action_batches(path, batch_rows)
+            if advance is not None:
+                batches = _advancing(batches, advance)
+            q = score_rows(critic, batches, i)
+            prev_ema = previous["tasks"][name].get("tau_ema") if previous else None
+            w = conservative_weights(
+                q, shared, params["percentile"], TauState(prev_ema), params["tau_min"],
+                params["tau_max"], params["tau_decay"], steps,
+            )
+            write_parquet(tmp / f"{name}.parquet", pa.table({
+                "weight": w.weight, "weight_scored": w.weight_scored, "q": w.q, "delta": w.delta,
+            }))
+            oracle_path = out / policy / "oracle" / f"{name}.parquet"
+            oracle = None
+            if oracle_path.exists():
+                oracle = pq.read_table(oracle_path).column(0).to_numpy()
+            tasks[name] = weight_summary(w, shared, oracle)
+        if final.exists():
+            shutil.rmtree(final)
+        os.replace(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    record = {"round": k, "steps": steps, "critic": str(critic_path),
+              "critic_step": critic.meta.get("step"), "tasks": tasks}
+    entry["rounds"] = [r for r in entry.get("rounds") or [] if r["round"] != k] + [record]
+    entry["rounds"].sort(key=lambda r: r["round"])
+    write_json(out / MANIFEST, manifest)
+    return record
+
+
+def _advancing(batches: Iterator[tuple[np.ndarray, np.ndarray]], advance: Callable[[int], None]
+               ) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    for obs, actions in batches:
+        yield obs, actions
+        advance(len(obs))
+
+
+def read_round_weights(out: Path, policy: str, task: str, k: int) -> np.ndarray:
+    """(m,) float32 weights of round k (round 0: the build's own ``weight`` column)."""
+    if k == 0:
+        return pq.read_table(out / policy / f"{task}.parquet", columns=["weight"]).column(0).to_numpy()
+    path = round_dir(out, policy, k) / f"{task}.parquet"
+    if not path.exists():
+        raise OutputError(f"{path}: no such round file")
+    return pq.read_table(path, columns=["weight"]).column(0).to_numpy()

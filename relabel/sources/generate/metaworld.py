@@ -1,0 +1,284 @@
+"""Meta-World v3 door and drawer data: scripted experts, and replay-like mixtures of them.
+
+Environment (``make_metaworld_env``, registered as ``relabel/MetaWorld-<task>-v3``):
+- The single-task v3 env of the task, 200-step episodes that do not end at success.
+- Goal hidden: the env's own partially observable mode, so ``obs[36:39]`` (the goal position)
+  is always zero. The goal of these tasks follows from the object's position anyway.
+- Object position drawn at every reset from the env's own seeded rng (``seed`` on reset).
+- One observation meaning per object: drawer-close reports the drawer handle 0.05 higher than
+  drawer-open and a zero quaternion, so its observation is rewritten to drawer-open's
+  convention (``obs[4:11]`` and the previous frame ``obs[22:29]``). Rewards and success still
+  come from the task's own unmodified code.
+
+Data: ``expert`` follows the scripted Meta-World policy with Gaussian noise ``EXPERT_NOISE``
+(std, action units) on every action. ``medium`` imitates an online learner's replay buffer:
+episode e of n takes, at each step with probability ``eps_e = 1 - (e + 1/2) / n``, a uniform
+random action and otherwise the scripted one, so behaviour improves from random to expert
+across the dataset. The scripted policies see the goal position (door-close needs it); the
+stored observations do not.
+
+Stored per episode (T = 200 except a shorter last episode): observations (T+1, 39) float64,
+actions (T, 4) float32, rewards (T,) float32 = 1.0 where the env reports success, no
+terminations, truncation at the last step. Infos (T+1 rows, row 0 from reset):
+``success`` (bool, own task) and ``oracle/<task>`` (float32) for the task itself and its
+sibling acting on the same object (door-open/door-close, drawer-open/drawer-close). The
+sibling's value applies the sibling env's success test to the current simulator state.
+"""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from relabel.sources.generate.writing import (
+    episode_buffer,
+    episode_lengths,
+    progress_bar,
+    write_minari_dataset,
+)
+
+VERSION = 1
+EPISODE_STEPS = 200
+EXPERT_NOISE = 0.1
+QUALITIES = ("expert", "medium")
+#: task -> (v3 env name, scripted policy class name, the other task acting on the same object)
+TASKS = {
+    "door-open": ("door-open-v3", "SawyerDoorOpenV3Policy", "door-close"),
+    "door-close": ("door-close-v3", "SawyerDoorCloseV3Policy", "door-open"),
+    "drawer-open": ("drawer-open-v3", "SawyerDrawerOpenV3Policy", "drawer-close"),
+    "drawer-close": ("drawer-close-v3", "SawyerDrawerCloseV3Policy", "drawer-open"),
+}
+#: task -> env name whose object observation convention it is rewritten to
+_CANONICAL_OBJECT = {"drawer-close": "drawer-open-v3"}
+
+
+def env_id(task: str) -> str:
+    """The gymnasium id under which the task's env is registered."""
+    return f"relabel/MetaWorld-{task}-v3"
+
+
+def _check_task(task: str) -> None:
+    if task not in TASKS:
+        raise ValueError(f"metaworld: task must be one of {', '.join(TASKS)}; got {task!r}")
+
+
+def _raw_env(task: str):
+    from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+    env = ALL_V3_ENVIRONMENTS[TASKS[task][0]]()
+    env._partially_observable = True
+    env._freeze_rand_vec = False  # a new object position at every reset ...
+    env.seeded_rand_vec = True  # ... drawn from env.np_random, not numpy's global rng
+    env._set_task_called = True
+    env.max_path_length = EPISODE_STEPS
+    return env
+
+
+class MetaWorldTask(gym.Wrapper):
+    """The raw env with goal hidden, seeded resets and one observation convention per object.
+
+    ``policy_obs`` is the unmodified env observation with the goal filled in: the input the
+    scripted policies were written for.
+    """
+
+    def __init__(self, task: str, seed: int | None = None) -> None:
+        from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+        super().__init__(_raw_env(task))
+        self.task = task
+        self.policy_obs: np.ndarray | None = None
+        canonical = _CANONICAL_OBJECT.get(task)
+        self._canonical_cls = ALL_V3_ENVIRONMENTS[canonical] if canonical else None
+        self._prev_object: np.ndarray | None = None
+        if seed is not None:
+            self.env.unwrapped.seed(seed)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if seed is not None:
+            self.env.unwrapped.seed(seed)  # Meta-World ignores reset(seed=...)
+        obs, info = self.env.reset()
+        self._prev_object = None
+        return self._observe(obs), info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return self._observe(obs), reward, terminated, truncated, info
+
+    def _observe(self, obs: np.ndarray) -> np.ndarray:
+        raw = self.env.unwrapped
+        policy_obs = obs.copy()
+        policy_obs[-3:] = raw._target_pos
+        self.policy_obs = policy_obs
+        if self._canonical_cls is None:
+            return obs
+        # The canonical env's own object read-out, applied to this simulator state.
+        obj = np.concatenate([self._canonical_cls._get_pos_objects(raw),
+                              self._canonical_cls._get_quat_objects(raw)])
+        out = obs.copy()
+        out[4:11] = obj
+        out[22:29] = obj if self._prev_object is None else self._prev_object
+        self._prev_object = obj
+        return out
+
+
+def make_metaworld_env(task: str, seed: int | None = None):
+    """The env of ``task`` as described in the module docstring (entry point of ``env_id``)."""
+    _check_task(task)
+    return MetaWorldTask(task, seed)
+
+
+def register_envs() -> None:
+    """Register ``relabel/MetaWorld-<task>-v3`` for every task (idempotent)."""
+    for task in TASKS:
+        if env_id(task) not in gym.registry:
+            gym.register(
+                id=env_id(task),
+                entry_point="relabel.sources.generate.metaworld:make_metaworld_env",
+                kwargs={"task": task},
+                max_episode_steps=EPISODE_STEPS,
+            )
+
+
+def task_success(task: str, raw) -> bool:
+    """Whether ``task`` is solved in the current state of raw env ``raw`` (same object model).
+
+    Each branch is the success test of that task's env (``evaluate_state``), with the target
+    that its ``reset_model`` derives from the object's base position.
+    """
+    if task in ("door-open", "door-close"):
+        handle = raw.data.geom("handle").xpos
+        base = raw.model.body("door").pos
+        if task == "door-open":
+            return bool(abs(handle[0] - (base[0] - 0.3)) <= 0.08)
+        return bool(np.linalg.norm(handle - (base + np.array([0.2, -0.2, 0.0]))) <= 0.08)
+    link = raw.get_body_com("drawer_link")
+    base = raw.model.body("drawer").pos
+    if task == "drawer-open":
+        handle = link + np.array([0.0, -0.16, 0.0])
+        return bool(np.linalg.norm(handle - (base + np.array([0.0, -0.36, 0.09]))) <= 0.03)
+    handle = link + np.array([0.0, -0.16, 0.05])
+    return bool(np.linalg.norm(handle - (base + np.array([0.0, -0.16, 0.09]))) <= 0.065)
+
+
+def scripted_policy(task: str):
+    """The Meta-World scripted policy of ``task`` (expects ``MetaWorldTask.policy_obs``)."""
+    from metaworld import policies
+
+    return getattr(policies, TASKS[task][1])()
+
+
+def random_action_probability(episode: int, n_episodes: int, quality: str) -> float:
+    """eps of an episode: 0 for expert data, falling linearly from ~1 to ~0 for medium."""
+    return 0.0 if quality == "expert" else 1.0 - (episode + 0.5) / n_episodes
+
+
+def _run_episode(env, policy, rng: np.random.Generator, n_steps: int, eps: float, noise: float):
+    task, sibling = env.task, TASKS[env.task][2]
+    raw = env.unwrapped
+    obs, _ = env.reset()
+    observations = [obs]
+    success = [task_success(task, raw)]
+    other = [task_success(sibling, raw)]
+    actions, rewards = [], []
+    randoms = rng.random(n_steps) < eps
+    uniform = rng.uniform(-1.0, 1.0, size=(n_steps, 4))
+    gauss = rng.normal(0.0, noise, size=(n_steps, 4))
+    for t in range(n_steps):
+        if randoms[t]:
+            action = uniform[t]
+        else:
+            # The policies write into slices of their input: hand them a copy.
+            action = np.clip(policy.get_action(env.policy_obs.copy()) + gauss[t], -1.0, 1.0)
+        action = action.astype(np.float32)
+        obs, _, _, _, info = env.step(action)
+        observations.append(obs)
+        actions.append(action)
+        solved = bool(info["success"])
+        success.append(solved)
+        rewards.append(1.0 if solved else 0.0)
+        other.append(task_success(sibling, raw))
+    truncations = np.zeros(n_steps, dtype=bool)
+    truncations[-1] = True
+    return episode_buffer(
+        observations=np.array(observations, dtype=np.float64),
+        actions=np.array(actions, dtype=np.float32),
+        rewards=np.array(rewards, dtype=np.float32),
+        terminations=np.zeros(n_steps, dtype=bool),
+        truncations=truncations,
+        infos={"success": np.array(success, dtype=bool),
+               "oracle": {task: np.array(success, dtype=np.float32),
+                          sibling: np.array(other, dtype=np.float32)}},
+    )
+
+
+def derived_seeds(task: str, seed: int) -> tuple[int, int]:
+    """(env seed, rng seed) of a dataset: different tasks with one seed get different objects."""
+    env_seed, rng_seed = np.random.SeedSequence([seed, list(TASKS).index(task)]).generate_state(2)
+    return int(env_seed), int(rng_seed)
+
+
+def generate_metaworld(
+    task: str,
+    quality: str,
+    transitions: int,
+    seed: int,
+    progress: bool = True,
+    root: Path | None = None,
+) -> Path:
+    """Generate Meta-World data for ``task`` as a Minari dataset under Minari root ``root``.
+
+    Args:
+        task: "door-open", "door-close", "drawer-open" or "drawer-close".
+        quality: "expert" (scripted policy, small noise) or "medium" (replay-like mixture).
+        transitions: total transitions, in 200-step episodes (the last one may be shorter).
+        seed: seeds object positions and every other draw; same seed, same arrays.
+        progress: show a progress bar.
+        root: Minari root to write into (default: Minari's own default root).
+
+    Returns:
+        The dataset's data folder, accepted by ``minari.MinariDataset(path)``.
+    """
+    params = normalize_params({"task": task, "quality": quality, "transitions": transitions,
+                               "seed": seed})
+    env_seed, rng_seed = derived_seeds(task, seed)
+    env = make_metaworld_env(task, seed=env_seed)
+    policy = scripted_policy(task)
+    rng = np.random.default_rng(rng_seed)
+    lengths = episode_lengths(transitions, EPISODE_STEPS)
+    buffers = []
+    with progress_bar(f"metaworld {task} {quality}", transitions, progress) as advance, \
+            warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the scripted policies warn on every large move
+        for e, n in enumerate(lengths):
+            eps = random_action_probability(e, len(lengths), quality)
+            buffers.append(_run_episode(env, policy, rng, n, eps, EXPERT_NOISE))
+            advance(n)
+    return write_minari_dataset(
+        root=root,
+        dataset_id=f"metaworld-{task}-{quality}-v{VERSION}",
+        buffers=buffers,
+        env_spec=gym.spec(env_id(task)),
+        algorithm_name=f"relabel: Meta-World scripted policy ({quality})",
+        description=f"Meta-World {task} {quality} data: {params}",
+    )
+
+
+def normalize_params(params: dict[str, Any]) -> dict[str, Any]:
+    """Check generator parameters; raises ``ValueError`` on bad input."""
+    from relabel.sources.generate.params import check_params
+
+    return check_params(
+        "metaworld",
+        params,
+        choices={"task": tuple(TASKS), "quality": QUALITIES},
+        positive_ints=("transitions",),
+        nonnegative_ints=("seed",),
+    )
+
+
+
+register_envs()
