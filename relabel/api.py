@@ -30,7 +30,7 @@ from relabel.writers.parquet import ParquetWriter
 
 MANIFEST = "manifest.json"
 RESCORED = ("cds", "cuds")
-BATCH_ROWS = 65536
+BATCH_ROWS = 262144  # rows per write: large enough for pyarrow's writer, small enough to bound memory
 
 Progress = Callable[[int], None]  # advance by n rows
 

@@ -19,7 +19,8 @@ class ParquetWriter:
         path.parent.mkdir(parents=True, exist_ok=True)
         if metadata:
             schema = schema.with_metadata({k.encode(): v.encode() for k, v in metadata.items()})
-        self._writer = pq.ParquetWriter(self.tmp, schema, compression="zstd")
+        self._writer = pq.ParquetWriter(self.tmp, schema, compression="zstd",
+                                        use_dictionary=_dictionary_columns(schema))
 
     def write(self, batch: pa.RecordBatch) -> None:
         self._writer.write_batch(batch)
@@ -31,6 +32,11 @@ class ParquetWriter:
     def abort(self) -> None:
         self._writer.close()
         discard(self.tmp)
+
+
+def _dictionary_columns(schema: pa.Schema) -> list[str]:
+    """Dictionary-encode scalar columns only: on float vectors it costs time and saves nothing."""
+    return [f.name for f in schema if not pa.types.is_fixed_size_list(f.type)]
 
 
 def write_parquet(path: Path, table: pa.Table) -> None:

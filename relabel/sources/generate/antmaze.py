@@ -13,6 +13,7 @@ env's sparse reward; infos carry ``success`` (bool).
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -116,7 +117,7 @@ def generate_antmaze_shaped(
     )
 
 
-def normalize_params(params: dict[str, Any]) -> dict[str, Any]:
+def normalize_params(params: Mapping[str, Any]) -> dict[str, Any]:
     """Check generator parameters and fill defaults; raises ``ValueError`` on bad input."""
     from relabel.sources.generate.params import check_params
 

@@ -5,6 +5,8 @@ Environment (``make_metaworld_env``, registered as ``relabel/MetaWorld-<task>-v3
 - Goal hidden: the env's own partially observable mode, so ``obs[36:39]`` (the goal position)
   is always zero. The goal of these tasks follows from the object's position anyway.
 - Object position drawn at every reset from the env's own seeded rng (``seed`` on reset).
+  The first observation is recomputed after a forward pass: drawer-open's raw one still shows
+  the drawer where the previous episode left it.
 - One observation meaning per object: drawer-close reports the drawer handle 0.05 higher than
   drawer-open and a zero quaternion, so its observation is rewritten to drawer-open's
   convention (``obs[4:11]`` and the previous frame ``obs[22:29]``). Rewards and success still
@@ -28,10 +30,12 @@ sibling's value applies the sibling env's success test to the current simulator 
 from __future__ import annotations
 
 import warnings
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 
 from relabel.sources.generate.writing import (
@@ -88,19 +92,30 @@ class MetaWorldTask(gym.Wrapper):
     def __init__(self, task: str, seed: int | None = None) -> None:
         from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 
-        super().__init__(_raw_env(task))
+        raw: Any = _raw_env(task)
+        super().__init__(raw)
+        self.raw = raw  # the SawyerXYZEnv itself, typed loosely: its API is mostly private
         self.task = task
         self.policy_obs: np.ndarray | None = None
         canonical = _CANONICAL_OBJECT.get(task)
         self._canonical_cls = ALL_V3_ENVIRONMENTS[canonical] if canonical else None
         self._prev_object: np.ndarray | None = None
         if seed is not None:
-            self.env.unwrapped.seed(seed)
+            raw.seed(seed)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         if seed is not None:
-            self.env.unwrapped.seed(seed)  # Meta-World ignores reset(seed=...)
+            self.raw.seed(seed)  # Meta-World ignores reset(seed=...)
         obs, info = self.env.reset()
+        raw = self.raw
+        # drawer-open moves the drawer after its last forward pass, so the raw first
+        # observation shows where the drawer was in the previous episode: recompute it.
+        mujoco.mj_forward(raw.model, raw.data)
+        current = raw._get_curr_obs_combined_no_goal()
+        obs = obs.copy()
+        obs[:18] = current
+        obs[18:36] = current
+        raw._prev_obs = current.copy()
         self._prev_object = None
         return self._observe(obs), info
 
@@ -109,7 +124,7 @@ class MetaWorldTask(gym.Wrapper):
         return self._observe(obs), reward, terminated, truncated, info
 
     def _observe(self, obs: np.ndarray) -> np.ndarray:
-        raw = self.env.unwrapped
+        raw = self.raw
         policy_obs = obs.copy()
         policy_obs[-3:] = raw._target_pos
         self.policy_obs = policy_obs
@@ -267,7 +282,7 @@ def generate_metaworld(
     )
 
 
-def normalize_params(params: dict[str, Any]) -> dict[str, Any]:
+def normalize_params(params: Mapping[str, Any]) -> dict[str, Any]:
     """Check generator parameters; raises ``ValueError`` on bad input."""
     from relabel.sources.generate.params import check_params
 

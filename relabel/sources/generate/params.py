@@ -52,12 +52,11 @@ def check_params(
             raise ValueError(f"{generator}: {name} must be an integer >= 0, got {value}")
         out[name] = value
     for name in floats:
-        value = merged[name]
-        if isinstance(value, bool) or not isinstance(value, numbers.Real) or not (
-            math.isfinite(value) and value >= 0
-        ):
-            raise ValueError(f"{generator}: {name} must be a finite number >= 0, got {value!r}")
-        out[name] = float(value)
+        raw = merged[name]
+        number = float(raw) if isinstance(raw, numbers.Real) and not isinstance(raw, bool) else -1
+        if not (math.isfinite(number) and number >= 0):
+            raise ValueError(f"{generator}: {name} must be a finite number >= 0, got {raw!r}")
+        out[name] = number
     return dict(sorted(out.items()))
 
 

@@ -21,6 +21,7 @@ gymnasium wrappers; ``tests/relabel/test_generate.py`` checks it matches ``env.s
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -185,7 +186,7 @@ def dataset_id(params: dict[str, Any]) -> str:
     return f"pointmaze-{params['maze']}-play-v{VERSION}"
 
 
-def normalize_params(params: dict[str, Any]) -> dict[str, Any]:
+def normalize_params(params: Mapping[str, Any]) -> dict[str, Any]:
     """Check generator parameters and fill defaults; raises ``ValueError`` on bad input."""
     from relabel.sources.generate.params import check_params
 

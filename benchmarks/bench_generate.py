@@ -1,0 +1,96 @@
+"""Generation throughput against a bare env step loop replaying the same actions.
+
+    .venv/bin/python benchmarks/bench_generate.py [--pointmaze N] [--metaworld N]
+
+"generate" times the generator's episode loop (planner/policy, stepping, recording);
+"+ write" adds writing the Minari dataset. "bare env" steps the plain gymnasium env
+(PointMaze: ``gym.make`` with its wrappers; Meta-World: the raw v3 env) with the actions the
+generator took, resetting at the same episode boundaries. Target: ratio >= 0.7.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from relabel.sources.generate import metaworld, pointmaze
+from relabel.sources.generate.writing import episode_lengths
+
+
+def _bare_rate(env, actions_per_episode: list[np.ndarray]) -> float:
+    n = sum(len(a) for a in actions_per_episode)
+    start = time.perf_counter()
+    for actions in actions_per_episode:
+        env.reset()
+        for action in actions:
+            env.step(action)
+    return n / (time.perf_counter() - start)
+
+
+def bench_pointmaze(transitions: int) -> dict:
+    episodes = pointmaze._Episodes("medium", 1000, 0.5, seed=0)
+    lengths = episode_lengths(transitions, 1000)
+    start = time.perf_counter()
+    buffers = [episodes.run(n) for n in lengths]
+    gen = transitions / (time.perf_counter() - start)
+    env = pointmaze.make_pointmaze_env("medium", 10**9)
+    env.reset(seed=0)
+    bare = _bare_rate(env, [b.actions for b in buffers])
+    with tempfile.TemporaryDirectory() as tmp:
+        start = time.perf_counter()
+        pointmaze.generate_pointmaze("medium", transitions, 0, progress=False, root=Path(tmp))
+        total = transitions / (time.perf_counter() - start)
+    return {"name": "pointmaze medium", "n": transitions, "gen": gen, "bare": bare, "total": total}
+
+
+def bench_metaworld(task: str, quality: str, transitions: int) -> dict:
+    env_seed, rng_seed = metaworld.derived_seeds(task, 0)
+    env = metaworld.make_metaworld_env(task, seed=env_seed)
+    policy = metaworld.scripted_policy(task)
+    rng = np.random.default_rng(rng_seed)
+    lengths = episode_lengths(transitions, metaworld.EPISODE_STEPS)
+    start = time.perf_counter()
+    buffers = [
+        metaworld._run_episode(env, policy, rng, n,
+                               metaworld.random_action_probability(e, len(lengths), quality),
+                               metaworld.EXPERT_NOISE)
+        for e, n in enumerate(lengths)
+    ]
+    gen = transitions / (time.perf_counter() - start)
+    raw = metaworld._raw_env(task)
+    raw.seed(env_seed)
+    bare = _bare_rate(raw, [b.actions for b in buffers])
+    with tempfile.TemporaryDirectory() as tmp:
+        start = time.perf_counter()
+        metaworld.generate_metaworld(task, quality, transitions, 0, progress=False,
+                                     root=Path(tmp))
+        total = transitions / (time.perf_counter() - start)
+    success = np.mean([b.rewards.max() == 1.0 for b in buffers])
+    return {"name": f"metaworld {task} {quality}", "n": transitions, "gen": gen, "bare": bare,
+            "total": total, "success": success}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--pointmaze", type=int, default=200_000)
+    parser.add_argument("--metaworld", type=int, default=4_000)
+    args = parser.parse_args()
+    warnings.simplefilter("ignore")
+    rows = [bench_pointmaze(args.pointmaze)]
+    for task, quality in [("door-open", "expert"), ("drawer-close", "medium")]:
+        rows.append(bench_metaworld(task, quality, args.metaworld))
+    print(f"{'dataset':<28}{'steps':>9}{'generate/s':>12}{'bare env/s':>12}{'ratio':>7}"
+          f"{'+ write/s':>11}{'success':>9}")
+    for r in rows:
+        success = f"{r['success']:.2f}" if "success" in r else "-"
+        print(f"{r['name']:<28}{r['n']:>9}{r['gen']:>12.0f}{r['bare']:>12.0f}"
+              f"{r['gen'] / r['bare']:>7.2f}{r['total']:>11.0f}{success:>9}")
+
+
+if __name__ == "__main__":
+    main()
