@@ -111,6 +111,23 @@ def rescore(
     _print_rounds({"policies": {policy: {"rounds": [record]}}, "tasks": manifest["tasks"]})
 
 
+@app.command()
+def export(
+    out_dir: Annotated[Path, typer.Argument(help="A build folder.")],
+    fmt: Annotated[str, typer.Option("--format", help="parquet, hdf5 or minari.")],
+    dest: Annotated[Path | None, typer.Option(help="Where to write (default: the build folder).")] = None,
+    policy: Annotated[list[str] | None, typer.Option(help="Only these policies (repeatable).")] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q")] = False,
+) -> None:
+    """Hand a build to other code: D4RL-key HDF5, Minari datasets, or a Parquet copy."""
+    from relabel.export import export_build
+
+    with errors(), row_progress(quiet) as progress:
+        paths = export_build(out_dir, fmt, dest, policy, progress)
+    for p in paths:
+        out.print(p, highlight=False)
+
+
 def _fmt(v: Any, pct: bool = False) -> str:
     if v is None:
         return "-"

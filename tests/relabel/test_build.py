@@ -263,3 +263,45 @@ def test_sigkill_mid_build_leaves_no_manifest(tmp_path, point_source):
     for p in out.rglob("*.parquet"):
         if ".tmp-" not in p.name:
             pq.read_table(p)
+
+
+@pytest.mark.parametrize("fmt", ["hdf5", "minari", "parquet"])
+def test_export_round_trips_every_format(tmp_path, point_source, fmt):
+    from relabel.export import export_build
+
+    spec = point_spec(tmp_path, point_source)
+    spec_dict = yaml.safe_load(spec.read_text())
+    spec_dict["output"]["formats"] = ["parquet"]
+    spec.write_text(yaml.safe_dump(spec_dict))
+    manifest = api.build_file(spec)
+    out = tmp_path / "out"
+    paths = export_build(out, fmt, tmp_path / "exported")
+    name = manifest["tasks"][1]
+    d = read_task(out, "uds", name)
+    if fmt == "hdf5":
+        with h5py.File(tmp_path / "exported" / "uds.hdf5") as f:
+            assert np.array_equal(f[name]["observations"][:], d["obs"])
+            assert np.array_equal(f[name]["rewards"][:], d["reward"])
+            assert np.array_equal(f[name]["timeouts"][:], d["timeout"])
+    elif fmt == "minari":
+        import minari
+
+        ds = minari.MinariDataset(tmp_path / "exported" / f"point-uds-{name}-v0" / "data")
+        eps = list(ds.iterate_episodes())
+        assert np.array_equal(np.concatenate([e.observations[:-1] for e in eps]), d["obs"])
+        assert np.array_equal(np.concatenate([e.infos["shared"] for e in eps]), d["shared"])
+    else:
+        assert pq.read_table(tmp_path / "exported" / "uds" / f"{name}.parquet").equals(
+            pq.read_table(out / "uds" / f"{name}.parquet"))
+    assert len(paths) >= 1
+
+
+def test_export_errors(tmp_path):
+    from relabel.errors import OutputError
+    from relabel.export import export_build
+
+    with pytest.raises(OutputError, match="no such build folder"):
+        export_build(tmp_path / "missing", "hdf5")
+    (tmp_path / "half").mkdir()
+    with pytest.raises(OutputError, match="did not complete"):
+        export_build(tmp_path / "half", "hdf5")

@@ -70,7 +70,7 @@ def test_direct_step_equals_env_step():
     env_b = pointmaze.make_pointmaze_env("medium")
     env_a.reset(seed=3)
     env_b.reset(seed=3)
-    a, b = env_a.unwrapped, env_b.unwrapped
+    b = env_b.unwrapped
     actions = np.random.default_rng(0).uniform(-1, 1, size=(400, 2)).astype(np.float32)
     for ax, ay in actions:  # full-force random pushes: wall contacts and the velocity clip
         obs, *_ = env_a.step(np.array([ax, ay], dtype=np.float32))

@@ -134,3 +134,15 @@ def write_round(root: Path, policy: str, round_index: int, seed: int = 0) -> lis
 def fake_out(tmp_path: Path) -> Path:
     """A fresh fake build folder with 3 tasks (60, 40, 30 own rows)."""
     return write_fake_out(tmp_path / "out")
+
+
+@pytest.fixture
+def make_round():
+    """``make_round(root, policy, k, seed)``: write random weights as round k (see write_round)."""
+    return write_round
+
+
+@pytest.fixture
+def dims() -> tuple[int, int]:
+    """(obs_dim, act_dim) of the fake build."""
+    return OBS_DIM, ACT_DIM
