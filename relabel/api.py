@@ -178,44 +178,21 @@ def build(
 def write_policy(prep: Prepared, kind: str, out_dir: Path,
                  progress: Callable[[str, int], Progress] | None) -> dict[str, Any]:
     """Plan and write every task of one policy in every format of the spec."""
-    spec, cols = prep.spec, prep.data.columns
-    formats = spec.output.formats
-    obs_dim, act_dim = cols.obs.shape[1], cols.actions.shape[1]
+    spec = prep.spec
     h5 = None
-    if "hdf5" in formats:
+    if "hdf5" in spec.output.formats:
         h5 = HDF5PolicyFile(out_dir / f"{kind}.hdf5", {"policy": kind, "spec": spec.name})
-    minari_root = Path(spec.output.minari_root or out_dir / "minari")
     entry: dict[str, Any] = {"kind": kind, "tasks": {}, "files": {"parquet": {}}, "rounds": []}
     try:
         for i, name in enumerate(spec.task_names):
             plan = plan_task(kind, prep.context, i)
             advance = progress(f"{kind}/{name}", len(plan.rows)) if progress else None
-            writers: list[Any] = [ParquetWriter(out_dir / kind / f"{name}.parquet",
-                                                effective_schema(obs_dim, act_dim),
-                                                {"policy": kind, "task": name})]
-            if h5 is not None:
-                writers.append(h5.task(name, len(plan.rows), obs_dim, act_dim))
-            if "minari" in formats:
-                writers.append(MinariWriter(minari_root, minari_id(spec.name, kind, name)))
-            try:
-                for batch in effective_batches(prep, plan):
-                    for w in writers:
-                        w.write(batch)
-                    if advance:
-                        advance(batch.num_rows)
-                for w in writers:
-                    w.close()
-            except BaseException:
-                for w in writers:
-                    w.abort()
-                raise
+            files = write_task(prep, kind, name, plan, out_dir, h5, advance)
+            for fmt, path in files.items():
+                entry["files"].setdefault(fmt, {})[name] = path
             entry["tasks"][name] = task_stats(prep, plan, i)
             if kind in RESCORED and prep.labels.oracle is not None:
                 write_oracle_file(out_dir, kind, name, prep.labels.oracle[plan.rows, i])
-            entry["files"]["parquet"][name] = f"{kind}/{name}.parquet"
-            if "minari" in formats:
-                entry["files"].setdefault("minari", {})[name] = str(
-                    minari_root / minari_id(spec.name, kind, name))
         if h5 is not None:
             h5.close()
             entry["files"]["hdf5"] = f"{kind}.hdf5"
@@ -224,6 +201,36 @@ def write_policy(prep: Prepared, kind: str, out_dir: Path,
             h5.abort()
         raise
     return entry
+
+
+def write_task(prep: Prepared, kind: str, name: str, plan: TaskPlan, out_dir: Path,
+               h5: HDF5PolicyFile | None, advance: Progress | None) -> dict[str, str]:
+    """Stream one task's plan into every writer at once; all complete or none published."""
+    spec, cols = prep.spec, prep.data.columns
+    obs_dim, act_dim = cols.obs.shape[1], cols.actions.shape[1]
+    files = {"parquet": f"{kind}/{name}.parquet"}
+    writers: list[Any] = [ParquetWriter(out_dir / files["parquet"], effective_schema(obs_dim, act_dim),
+                                        {"policy": kind, "task": name})]
+    if h5 is not None:
+        writers.append(h5.task(name, len(plan.rows), obs_dim, act_dim))
+    if "minari" in spec.output.formats:
+        root = Path(spec.output.minari_root or out_dir / "minari")
+        dataset_id = minari_id(spec.name, kind, name)
+        writers.append(MinariWriter(root, dataset_id))
+        files["minari"] = str(root / dataset_id)
+    try:
+        for batch in effective_batches(prep, plan):
+            for w in writers:
+                w.write(batch)
+            if advance:
+                advance(batch.num_rows)
+        for w in writers:
+            w.close()
+    except BaseException:
+        for w in writers:
+            w.abort()
+        raise
+    return files
 
 
 def write_oracle_file(out_dir: Path, kind: str, task: str, oracle: np.ndarray) -> None:

@@ -73,7 +73,7 @@ def _copy_parquet(out: Path, files: dict[str, str], dest: Path) -> list[str]:
     return paths
 
 
-def _batches(path: Path, advance: Callable[[int], None] | None):  # type: ignore[no-untyped-def]
+def _batches(path: Path, advance: Callable[[int], None] | None):
     for batch in pq.ParquetFile(path).iter_batches(batch_size=262144):
         yield batch
         if advance:

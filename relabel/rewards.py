@@ -46,14 +46,14 @@ def label_rewards(spec: Spec, data: SourceData, tasks: np.ndarray) -> Labels:
         if data.positions is None:
             raise SourceError(f"{data.origin}: reward.position: no achieved positions in the source")
         goals = np.asarray([t.goal for t in spec.tasks], dtype=np.float32)
-        oracle = goal_oracle(data.positions, goals, spec.reward.radius)
-        rewards = oracle[own, tasks]
+        truth = goal_oracle(data.positions, goals, spec.reward.radius)
+        rewards = truth[own, tasks]
         terms = rewards > 0 if spec.reward.terminate_on_success else data.columns.terminals
-        return Labels(rewards, terms, oracle, spec.reward.terminate_on_success, True)
+        return Labels(rewards, terms, truth, spec.reward.terminate_on_success, True)
     assert isinstance(spec.reward, FromSource)
     rewards = data.columns.rewards.astype(np.float32)
     binary = bool(np.isin(rewards, (0.0, 1.0)).all())
-    oracle = None
+    oracle: np.ndarray | None = None
     names = spec.task_names
     if any(name in data.oracle for name in names):
         oracle = np.zeros((n, len(names)), dtype=np.float32)

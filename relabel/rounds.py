@@ -19,7 +19,14 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from relabel.errors import OutputError
-from relabel.scoring import SCORE_BATCH, TauState, conservative_weights, load_critic, score_rows, weight_summary
+from relabel.scoring import (
+    SCORE_BATCH,
+    TauState,
+    conservative_weights,
+    load_critic,
+    score_rows,
+    weight_summary,
+)
 from relabel.table import to_matrix
 from relabel.writers.parquet import write_parquet
 

@@ -194,7 +194,7 @@ ORACLE_POLICIES = frozenset({"all", "cds"})
 
 class Output(_Strict):
     dir: str
-    formats: list[Literal["parquet", "hdf5", "minari"]] = Field(default_factory=lambda: ["parquet"])
+    formats: list[Literal["parquet", "hdf5", "minari"]] = ["parquet"]
     minari_root: str | None = None
 
     @field_validator("formats")

@@ -85,7 +85,7 @@ def concat_sources(parts: list[SourceData]) -> tuple[SourceData, np.ndarray]:
     )
     positions = None
     if all(p.positions is not None for p in parts):
-        positions = np.concatenate([p.positions for p in parts])  # type: ignore[misc]
+        positions = np.concatenate([p.positions for p in parts])
     keys = sorted({k for p in parts for k in p.oracle})
     oracle = {
         k: np.concatenate([p.oracle.get(k, np.zeros(p.n_rows, np.float32)) for p in parts])

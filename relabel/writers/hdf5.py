@@ -50,7 +50,7 @@ class HDF5PolicyFile:
 
 
 class _GroupWriter:
-    def __init__(self, group, n_rows: int, obs_dim: int, act_dim: int):  # type: ignore[no-untyped-def]
+    def __init__(self, group, n_rows: int, obs_dim: int, act_dim: int):
         shapes = {"observations": (obs_dim,), "next_observations": (obs_dim,), "actions": (act_dim,)}
         dtypes = {"terminals": bool, "timeouts": bool, "shared": bool, "source_task": np.int16}
         self._sets = {

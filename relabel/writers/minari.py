@@ -77,7 +77,7 @@ class MinariWriter:
             discard(tmp_root)
 
 
-def _episodes(table: pa.Table, buffer_cls):  # type: ignore[no-untyped-def]
+def _episodes(table: pa.Table, buffer_cls):
     obs = to_matrix(table.column("obs"))
     nxt = to_matrix(table.column("next_obs"))
     act = to_matrix(table.column("action"))
@@ -85,7 +85,8 @@ def _episodes(table: pa.Table, buffer_cls):  # type: ignore[no-untyped-def]
             ("reward", "terminal", "timeout", "weight", "shared", "source_task", "row")}
     ends = np.flatnonzero(cols["terminal"] | cols["timeout"])
     start = 0
-    for k, end in enumerate(ends):
+    for k, end_ in enumerate(ends):
+        end = int(end_)
         sl = slice(start, end + 1)
         yield buffer_cls(
             id=k,
