@@ -136,8 +136,8 @@ def _fmt(v: Any, pct: bool = False) -> str:
 
 def _print_policies(manifest: dict[str, Any], title: str) -> None:
     t = Table(title=title)
-    for col in ("policy", "task", "own rows", "shared rows", "own reward sum",
-                "shared reward sum", "shared truly successful"):
+    # Short headers keep the table whole in an 80-column terminal.
+    for col in ("policy", "task", "own", "shared", "own r sum", "shared r sum", "shared ok"):
         t.add_column(col, justify="left" if col in ("policy", "task") else "right")
     for kind, entry in manifest["policies"].items():
         for name, s in entry["tasks"].items():
@@ -145,6 +145,8 @@ def _print_policies(manifest: dict[str, Any], title: str) -> None:
                       _fmt(s["reward_sum_own"]), _fmt(s["reward_sum_shared"]),
                       _fmt(s["oracle_success_shared"], pct=True))
     out.print(t)
+    out.print("shared ok: share of shared rows truly successful for the task (oracle)",
+              style="dim")
 
 
 def _print_rounds(manifest: dict[str, Any]) -> None:

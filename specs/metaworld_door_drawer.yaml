@@ -32,9 +32,14 @@ sharing:
   - {kind: cds, percentile: 50, tau_min: 1, tau_max: 50}
   - {kind: cuds, percentile: 50, tau_min: 1, tau_max: 50}
 output: {dir: runs/metaworld_door_drawer, formats: [parquet, hdf5]}
+# Evaluation runs in the environment the data was generated in (goal hidden, one observation
+# convention per object), named as a gymnasium id with the module that registers it.
 evaluation:
   kind: metaworld
-  envs: {door-open: door-open-v3, door-close: door-close-v3, drawer-open: drawer-open-v3,
-         drawer-close: drawer-close-v3}
+  envs:
+    door-open: "relabel.sources.generate.metaworld:relabel/MetaWorld-door-open-v3"
+    door-close: "relabel.sources.generate.metaworld:relabel/MetaWorld-door-close-v3"
+    drawer-open: "relabel.sources.generate.metaworld:relabel/MetaWorld-drawer-open-v3"
+    drawer-close: "relabel.sources.generate.metaworld:relabel/MetaWorld-drawer-close-v3"
   max_episode_steps: 200
   episodes: 50

@@ -1,0 +1,144 @@
+"""Checkpoints (tensors and plain containers only) and the critic artifact read by relabel.
+
+A checkpoint is a ``torch.save`` of a dict of tensors, numbers, strings, lists and dicts, loaded
+back with ``weights_only=True`` so no arbitrary object is ever unpickled. It carries
+``format_version`` and is refused when the version differs.
+
+The critic artifact (docs/CONTRACTS.md) is a folder with ``critic.pt`` (TorchScript) and
+``critic.json``; the scripted module holds one run's twin critics and appends the task one-hot
+itself.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from train.config import TrainError
+from train.cql import CQL
+
+CHECKPOINT_VERSION = 1
+CRITIC_VERSION = 1
+
+
+class CheckpointError(TrainError):
+    """A checkpoint is missing, unreadable or of another format version."""
+
+
+def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> None:
+    """Write ``payload`` plus the format version to ``path`` (temp name, then rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save({"format_version": CHECKPOINT_VERSION, **payload}, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """Load a checkpoint written by :func:`save_checkpoint` (``weights_only=True``).
+
+    Raises:
+        CheckpointError: missing file, unreadable content or another format version.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: checkpoint not found")
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as err:  # torch raises several unrelated types for corrupt files
+        raise CheckpointError(f"{path}: cannot load checkpoint ({err})") from None
+    version = payload.get("format_version") if isinstance(payload, dict) else None
+    if version != CHECKPOINT_VERSION:
+        raise CheckpointError(f"{path}: checkpoint format_version {version!r}, expected {CHECKPOINT_VERSION}")
+    return payload
+
+
+class _TwinLayer(nn.Module):
+    """Both twins' linear layer: weight (2, in, out), bias (2, 1, out)."""
+
+    def __init__(self, weight: Tensor, bias: Tensor, relu: bool) -> None:
+        super().__init__()
+        self.weight = nn.Parameter(weight, requires_grad=False)
+        self.bias = nn.Parameter(bias.unsqueeze(1), requires_grad=False)
+        self.relu = relu
+
+    def forward(self, h: Tensor) -> Tensor:
+        h = torch.baddbmm(self.bias, h, self.weight)
+        return F.relu(h) if self.relu else h
+
+
+class TwinCritic(nn.Module):
+    """Min over twin critics of one run: ``forward(obs, action, task) -> (B,)``."""
+
+    def __init__(self, layers: list[tuple[Tensor, Tensor]], n_tasks: int) -> None:
+        super().__init__()
+        last = len(layers) - 1
+        self.layers = nn.ModuleList([_TwinLayer(w, b, relu=i < last) for i, (w, b) in enumerate(layers)])
+        self.n_tasks = n_tasks
+
+    def forward(self, obs: Tensor, action: Tensor, task: Tensor) -> Tensor:
+        onehot = F.one_hot(task.long(), self.n_tasks).to(obs.dtype)
+        x = torch.cat([obs, onehot, action], dim=-1)
+        h = x.unsqueeze(0).expand(2, x.shape[0], x.shape[1])
+        for layer in self.layers:
+            h = layer(h)
+        return h.squeeze(-1).amin(0)
+
+
+def export_critic(
+    model: CQL,
+    run_index: int,
+    path_dir: str | Path,
+    tasks: list[str],
+    policy: str,
+    step: int,
+) -> Path:
+    """Write one run's twin critic as ``critic.pt`` (TorchScript) + ``critic.json``.
+
+    The folder is written under a temp name and renamed, replacing an older artifact.
+
+    Returns:
+        The artifact folder.
+    """
+    path_dir = Path(path_dir)
+    module = torch.jit.script(TwinCritic(list(model.critic_layers(run_index)), model.n_tasks))
+    meta = {
+        "format_version": CRITIC_VERSION,
+        "obs_dim": model.obs_dim,
+        "act_dim": model.act_dim,
+        "n_tasks": model.n_tasks,
+        "tasks": list(tasks),
+        "policy": policy,
+        "step": int(step),
+    }
+    tmp = path_dir.with_name(path_dir.name + ".tmp")
+    tmp.mkdir(parents=True, exist_ok=True)
+    torch.jit.save(module, str(tmp / "critic.pt"))
+    (tmp / "critic.json").write_text(json.dumps(meta, indent=2) + "\n")
+    old = path_dir.with_name(path_dir.name + ".old")
+    if path_dir.exists():
+        os.replace(path_dir, old)
+    os.replace(tmp, path_dir)
+    if old.exists():
+        for child in old.iterdir():
+            child.unlink()
+        old.rmdir()
+    return path_dir
+
+
+def load_critic(path_dir: str | Path) -> tuple[torch.jit.ScriptModule, dict[str, Any]]:
+    """Load an artifact written by :func:`export_critic` (module on CPU, and its metadata)."""
+    path_dir = Path(path_dir)
+    for name in ("critic.pt", "critic.json"):
+        if not (path_dir / name).is_file():
+            raise CheckpointError(f"{path_dir / name}: not found")
+    meta = json.loads((path_dir / "critic.json").read_text())
+    if meta.get("format_version") != CRITIC_VERSION:
+        raise CheckpointError(f"{path_dir / 'critic.json'}: format_version {meta.get('format_version')!r}")
+    return torch.jit.load(str(path_dir / "critic.pt"), map_location="cpu"), meta

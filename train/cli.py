@@ -1,0 +1,114 @@
+"""``train``: multi-task CQL on the effective datasets written by ``relabel build``."""
+
+from __future__ import annotations
+
+from enum import StrEnum
+from pathlib import Path
+from typing import Annotated, NoReturn
+
+import typer
+
+from train.config import TrainError, make_config
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help="Multi-task CQL on the effective datasets written by `relabel build`.",
+)
+
+
+class Policy(StrEnum):
+    none = "none"
+    all = "all"
+    uds = "uds"
+    cds = "cds"
+    cuds = "cuds"
+
+
+class Profile(StrEnum):
+    paper = "paper"
+    cpu = "cpu"
+
+
+class Precision(StrEnum):
+    fp32 = "fp32"
+    bf16 = "bf16"
+
+
+def _fail(err: Exception) -> NoReturn:
+    typer.echo(f"error: {err}", err=True)
+    raise typer.Exit(2)
+
+
+@app.command()
+def fit(
+    out: Annotated[Path, typer.Argument(help="A `relabel build` output folder.")],
+    policy: Annotated[Policy, typer.Option(help="Sharing policy to train on.")],
+    config: Annotated[
+        Path | None, typer.Option(help="YAML/JSON file of config keys (over the profile).")
+    ] = None,
+    profile: Annotated[Profile, typer.Option(help="Base settings.")] = Profile.paper,
+    steps: Annotated[int | None, typer.Option(help="Gradient updates.")] = None,
+    seed: Annotated[int | None, typer.Option(help="Run seed.")] = None,
+    device: Annotated[str | None, typer.Option(help="cpu or cuda[:N].")] = None,
+    precision: Annotated[Precision | None, typer.Option(help="fp32 or bf16 matmuls.")] = None,
+    run_dir: Annotated[
+        Path | None, typer.Option(help="Run folder (default runs/<out>/<policy>/seed<S>).")
+    ] = None,
+    resume: Annotated[bool, typer.Option(help="Continue from the run's checkpoint.")] = False,
+    rescore_every: Annotated[
+        int | None, typer.Option(help="CUDS: rescore shared rows every K updates.")
+    ] = None,
+    quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+) -> None:
+    """Train multi-task CQL on one sharing policy, evaluate, checkpoint, export the critic."""
+    from train.loop import fit as fit_run
+    from train.loop import relabel_rescore_hook
+
+    overrides = {
+        "steps": steps,
+        "seed": seed,
+        "device": device,
+        "precision": precision.value if precision else None,
+        "rescore_every": rescore_every,
+    }
+    try:
+        cfg = make_config(profile.value, config, **overrides)
+        folder = run_dir or Path("runs") / out.name / policy.value / f"seed{cfg.seed}"
+        saved = folder / "config.json"
+        if resume and config is None and saved.is_file():
+            cfg = make_config(profile.value, saved, **overrides)
+        hook = relabel_rescore_hook(out, policy.value) if cfg.rescore_every else None
+        result = fit_run(out, policy.value, cfg, folder, resume, not quiet, hook)
+    except TrainError as err:
+        _fail(err)
+    typer.echo(f"{result.run_dir}: {result.steps} updates")
+    if result.success:
+        average = sum(result.success.values()) / len(result.success)
+        typer.echo(
+            f"success: average {average:.3f} "
+            + " ".join(f"{task}={value:.3f}" for task, value in result.success.items())
+        )
+
+
+@app.command("eval")
+def eval_run(
+    run_dir: Annotated[Path, typer.Argument(help="A folder written by `train fit`.")],
+    episodes: Annotated[int | None, typer.Option(help="Episodes per task.")] = None,
+    quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+) -> None:
+    """Evaluate a run's latest checkpoint; writes RUN_DIR/eval.json."""
+    from train.loop import evaluate_run
+
+    try:
+        doc = evaluate_run(run_dir, episodes, progress=not quiet)
+    except TrainError as err:
+        _fail(err)
+    for task, value in doc["success"].items():
+        typer.echo(f"{task}: {value:.3f}")
+    typer.echo(f"average: {doc['average']:.3f} ({doc['episodes']} episodes per task)")
+
+
+def main() -> None:
+    """Console entry point."""
+    app()

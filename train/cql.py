@@ -1,0 +1,484 @@
+"""Multi-task CQL(H) on stacked ensembles: one object trains R independent runs at once.
+
+Every network is a stack: a linear layer holds weights shaped ``(R, K, in, out)`` (R runs,
+K members: 1 for the actor, 2 for the twin critics) and runs as one ``torch.baddbmm`` over the
+``R * K`` matrices. Runs never mix: each has its own initialisation seed, its own noise
+generator, its own rows of every batch, and its losses are summed over runs (Adam is
+elementwise, so one optimiser over stacked tensors is R independent optimisers).
+
+Batches are tensors shaped ``(R, B, ...)``. The critic's first layer is split into a state part
+(computed once per row) and an action part (computed per sampled action), so the ``1 + 3n``
+actions of a row share one state projection::
+
+    x = [s, onehot(task)]                 (R, B, obs_dim + n_tasks)
+    h1[r, k, b, j] = relu(x[r, b] @ W1x[r, k] + a[r, b, j] @ W1a[r, k] + b1[r, k])
+    Q[r, k, b, j]  = MLP_rest(h1)          (R, 2, B, S)      S = actions per row
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from train.config import TrainConfig
+
+LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
+ALPHA_PRIME_MAX = 1e6
+_HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
+
+
+@dataclass
+class Batch:
+    """Rows of R runs. Shapes: ``(R, B, ...)`` (or ``(B, ...)`` before :meth:`stack`)."""
+
+    obs: Tensor  # (R, B, obs_dim) float32
+    action: Tensor  # (R, B, act_dim) float32
+    reward: Tensor  # (R, B) float32, already scaled and shifted
+    next_obs: Tensor  # (R, B, obs_dim) float32
+    terminal: Tensor  # (R, B) float32 in {0, 1}
+    weight: Tensor  # (R, B) float32 in [0, 1]
+    task: Tensor  # (R, B) int64
+
+    @staticmethod
+    def stack(batches: Sequence[Batch]) -> Batch:
+        """Stack per-run batches ``(B, ...)`` into one ``(R, B, ...)`` batch."""
+        names = Batch.__dataclass_fields__
+        return Batch(**{n: torch.stack([getattr(b, n) for b in batches]) for n in names})
+
+
+# ---------------------------------------------------------------------------------------------
+# Loss pieces: pure functions of tensors, one value per run.
+# ---------------------------------------------------------------------------------------------
+
+
+def td_target(
+    rewards: Tensor,  # (R, B)
+    terminals: Tensor,  # (R, B)
+    next_q: Tensor,  # (R, B) min over target twins at (s', a')
+    next_log_pi: Tensor,  # (R, B)
+    alpha: Tensor,  # (R,)
+    discount: float,
+    backup_entropy: bool,
+) -> Tensor:
+    """``y = r + discount (1 - d) (min_k Qbar_k(s', a') [- alpha log pi(a'|s')])``, (R, B)."""
+    value = next_q - alpha[:, None] * next_log_pi if backup_entropy else next_q
+    return rewards + discount * (1.0 - terminals) * value
+
+
+def q_loss(q_data: Tensor, targets: Tensor, weights: Tensor) -> Tensor:
+    """Weighted TD loss ``mean_b w_b sum_k (Q_k - y_b)^2``.
+
+    Args:
+        q_data: (R, 2, B) twin Q-values of the data actions.
+        targets: (R, B) TD targets (no gradient).
+        weights: (R, B) row weights.
+
+    Returns:
+        (R,) loss per run.
+    """
+    errors = (q_data - targets[:, None]).square().sum(1)  # (R, B)
+    return (weights * errors).mean(-1)
+
+
+def cql_penalty(
+    q_samples: Tensor,  # (R, 2, B, S) Q at (s, a_j) for the sampled actions
+    log_densities: Tensor,  # (R, B, S) log proposal density of each sampled action
+    q_data: Tensor,  # (R, 2, B)
+    weights: Tensor,  # (R, B)
+    temperature: float,
+) -> Tensor:
+    """Weighted CQL(H) gap per twin: ``mean_b w_b (T lse_j((Q_kj - log rho_j)/T) - Q_k)``.
+
+    Returns:
+        (R, 2) gap per run and twin (the importance-sampled log-sum-exp minus data Q).
+    """
+    scores = (q_samples - log_densities[:, None]) / temperature
+    lse = temperature * torch.logsumexp(scores, dim=-1)  # (R, 2, B)
+    return (weights[:, None] * (lse - q_data)).mean(-1)
+
+
+def conservative_loss(
+    gaps: Tensor,  # (R, 2)
+    cql_alpha: float,
+    alpha_prime: Tensor | None,  # (R,) Lagrange multiplier (no gradient), or None
+    target_action_gap: float,
+) -> Tensor:
+    """CQL term added to the critic loss, (R,): fixed weight or Lagrange-weighted."""
+    if alpha_prime is None:
+        return cql_alpha * gaps.sum(-1)
+    return (alpha_prime[:, None] * cql_alpha * (gaps - target_action_gap)).sum(-1)
+
+
+def alpha_prime_loss(
+    log_alpha_prime: Tensor,  # (R,)
+    gaps: Tensor,  # (R, 2) detached
+    cql_alpha: float,
+    target_action_gap: float,
+) -> Tensor:
+    """Lagrange multiplier loss ``-alpha' cql_alpha mean_k (gap_k - tau)``, (R,)."""
+    alpha_prime = log_alpha_prime.exp().clamp(0.0, ALPHA_PRIME_MAX)
+    return -(alpha_prime * cql_alpha * (gaps - target_action_gap).mean(-1))
+
+
+def policy_loss(log_pi: Tensor, q_pi: Tensor, alpha: Tensor, weights: Tensor) -> Tensor:
+    """Weighted actor loss ``mean_b w_b (alpha log pi(a~|s) - min_k Q_k(s, a~))``, (R,).
+
+    Args:
+        log_pi: (R, B) log-density of the reparameterised action.
+        q_pi: (R, B) min over twins at that action (critic weights detached).
+        alpha: (R,) entropy temperature (detached).
+        weights: (R, B) row weights.
+    """
+    return (weights * (alpha[:, None] * log_pi - q_pi)).mean(-1)
+
+
+def alpha_loss(log_alpha: Tensor, log_pi: Tensor, target_entropy: float) -> Tensor:
+    """Temperature loss ``-mean_b log_alpha (log pi + target_entropy)``, (R,); log_pi detached."""
+    return -(log_alpha[:, None] * (log_pi + target_entropy)).mean(-1)
+
+
+def squashed_sample(mean: Tensor, log_std: Tensor, noise: Tensor) -> tuple[Tensor, Tensor]:
+    """Tanh-Gaussian reparameterised sample and its log-density (tanh Jacobian included).
+
+    ``mean``/``log_std`` broadcast against ``noise`` (..., act_dim).
+    Returns actions (..., act_dim) and log-densities (...).
+    """
+    pre = mean + log_std.exp() * noise
+    gauss = (-0.5 * noise.square() - log_std - _HALF_LOG_2PI).sum(-1)
+    # log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)), stable for large |u|
+    jacobian = (2.0 * (math.log(2.0) - pre - F.softplus(-2.0 * pre))).sum(-1)
+    return torch.tanh(pre), gauss - jacobian
+
+
+# ---------------------------------------------------------------------------------------------
+# Stacked networks
+# ---------------------------------------------------------------------------------------------
+
+
+class StackedMLP(nn.Module):
+    """R x K independent ReLU MLPs; layer i has weight (R, K, in, out) and bias (R, K, out)."""
+
+    def __init__(self, n_runs: int, n_members: int, sizes: Sequence[int]) -> None:
+        super().__init__()
+        self.n_runs, self.n_members = n_runs, n_members
+        pairs = list(zip(sizes[:-1], sizes[1:], strict=True))
+        self.weights = nn.ParameterList(
+            [nn.Parameter(torch.empty(n_runs, n_members, i, o)) for i, o in pairs]
+        )
+        self.biases = nn.ParameterList(
+            [nn.Parameter(torch.empty(n_runs, n_members, o)) for _, o in pairs]
+        )
+
+    @torch.no_grad()
+    def reset_run(self, run: int, generator: torch.Generator) -> None:
+        """Initialise one run like ``nn.Linear`` (uniform +-1/sqrt(fan_in)) from ``generator``."""
+        for w, b in zip(self.weights, self.biases, strict=True):
+            bound = 1.0 / math.sqrt(w.shape[2])
+            for k in range(self.n_members):
+                for p in (w[run, k], b[run, k]):
+                    p.copy_(torch.rand(p.shape, generator=generator) * 2 * bound - bound)
+
+    def layers(self, detach: bool = False) -> list[tuple[Tensor, Tensor]]:
+        """(weight, bias) per layer, optionally detached (gradients flow to inputs only)."""
+        pairs = list(zip(self.weights, self.biases, strict=True))
+        return [(w.detach(), b.detach()) for w, b in pairs] if detach else pairs
+
+    def forward(self, x: Tensor, detach: bool = False) -> Tensor:
+        """x (R*K, N, in) -> (R*K, N, out)."""
+        return run_layers(x, self.layers(detach))
+
+
+def run_layers(h: Tensor, layers: Sequence[tuple[Tensor, Tensor]]) -> Tensor:
+    """Apply stacked layers to h (M, N, in), M = R*K; ReLU between layers, none at the end."""
+    for i, (w, b) in enumerate(layers):
+        m = w.shape[0] * w.shape[1]
+        # bmm, then in-place bias and ReLU: faster than baddbmm on CPU (no beta=1 pass), and
+        # safe for autograd since bmm's backward needs only its inputs.
+        h = torch.bmm(h, w.reshape(m, *w.shape[2:]))
+        h = h.add_(b.reshape(m, 1, -1).to(h.dtype))
+        if i < len(layers) - 1:
+            h = F.relu_(h)
+    return h
+
+
+def critic_values(layers: Sequence[tuple[Tensor, Tensor]], x: Tensor, actions: Tensor) -> Tensor:
+    """Twin Q-values of S actions per row: x (R, B, dx), actions (R, B, S, da) -> (R, K, B, S)."""
+    runs, rows, per_row, _ = actions.shape
+    w1, b1 = layers[0]
+    k, dx = w1.shape[1], x.shape[-1]
+    m = runs * k
+    xs = x.unsqueeze(1).expand(runs, k, rows, dx).reshape(m, rows, dx)
+    state_part = torch.baddbmm(b1.reshape(m, 1, -1), xs, w1[:, :, :dx].reshape(m, dx, -1))
+    flat = actions.reshape(runs, 1, rows * per_row, -1).expand(runs, k, -1, -1)
+    w1a = w1[:, :, dx:].reshape(m, -1, w1.shape[-1])
+    action_part = torch.bmm(flat.reshape(m, rows * per_row, -1), w1a)
+    hidden = action_part.view(m, rows, per_row, -1) + state_part.unsqueeze(2)  # (R*K, B, S, H)
+    if len(layers) == 1:
+        return hidden.view(runs, k, rows, per_row)
+    out = run_layers(F.relu(hidden, inplace=True).view(m, rows * per_row, -1), layers[1:])
+    return out.view(runs, k, rows, per_row)
+
+
+class CQL:
+    """Multi-task CQL(H) for ``n_runs`` independent runs trained in lockstep.
+
+    Args:
+        cfg: trainer config (networks, learning rates, CQL settings, precision).
+        obs_dim: observation size.
+        act_dim: action size (actions live in [-1, 1]).
+        n_tasks: number of tasks (one-hot appended to the state).
+        n_runs: R, number of stacked runs.
+        seeds: one seed per run (default ``cfg.seed + r``).
+        device: torch device (default ``cfg.device``).
+    """
+
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        obs_dim: int,
+        act_dim: int,
+        n_tasks: int,
+        n_runs: int = 1,
+        seeds: Sequence[int] | None = None,
+        device: str | torch.device | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.obs_dim, self.act_dim, self.n_tasks, self.n_runs = obs_dim, act_dim, n_tasks, n_runs
+        self.seeds = list(seeds) if seeds is not None else [cfg.seed + r for r in range(n_runs)]
+        if len(self.seeds) != n_runs:
+            raise ValueError(f"need {n_runs} seeds, got {len(self.seeds)}")
+        self.device = torch.device(device if device is not None else cfg.device)
+        self.target_entropy = (
+            float(cfg.target_entropy) if cfg.target_entropy is not None else -float(act_dim)
+        )
+        dx = obs_dim + n_tasks
+        self.actor = StackedMLP(n_runs, 1, [dx, *cfg.actor_hidden, 2 * act_dim])
+        self.critic = StackedMLP(n_runs, 2, [dx + act_dim, *cfg.critic_hidden, 1])
+        self.target = StackedMLP(n_runs, 2, [dx + act_dim, *cfg.critic_hidden, 1])
+        for r, seed in enumerate(self.seeds):
+            gen = torch.Generator().manual_seed(seed)
+            self.actor.reset_run(r, gen)
+            self.critic.reset_run(r, gen)
+        self.target.load_state_dict(self.critic.state_dict())
+        self.target.requires_grad_(False)
+        for module in (self.actor, self.critic, self.target):
+            module.to(self.device)
+        init = math.log(cfg.init_alpha)
+        self.log_alpha = nn.Parameter(torch.full((n_runs,), init, device=self.device))
+        self.log_alpha_prime = nn.Parameter(torch.zeros(n_runs, device=self.device))
+        groups = [
+            {"params": list(self.actor.parameters()), "lr": cfg.actor_lr},
+            {"params": list(self.critic.parameters()), "lr": cfg.critic_lr},
+            {"params": [self.log_alpha], "lr": cfg.alpha_lr if cfg.auto_entropy else 0.0},
+            {"params": [self.log_alpha_prime], "lr": cfg.critic_lr if cfg.cql_lagrange else 0.0},
+        ]
+        self.optimizer = torch.optim.Adam(groups, fused=True)
+        self.generators = [
+            torch.Generator(self.device).manual_seed(_noise_seed(s)) for s in self.seeds
+        ]
+        self.steps_done = 0
+
+    # -- helpers -------------------------------------------------------------------------------
+
+    def _autocast(self) -> contextlib.AbstractContextManager[None]:
+        if self.cfg.precision == "bf16":
+            return torch.autocast(self.device.type, dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    def _states(self, obs: Tensor, task: Tensor) -> Tensor:
+        onehot = F.one_hot(task, self.n_tasks).to(obs.dtype)
+        return torch.cat([obs, onehot], dim=-1)
+
+    def _policy(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """Mean and clamped log-std, (R, N, act_dim) each, in fp32."""
+        with self._autocast():
+            out = self.actor(x)
+        mean, log_std = out.float().chunk(2, dim=-1)
+        return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+
+    def _q(self, net: StackedMLP, x: Tensor, actions: Tensor, detach: bool = False) -> Tensor:
+        with self._autocast():
+            q = critic_values(net.layers(detach), x, actions)
+        return q.float()
+
+    def _noise(self, rows: int) -> tuple[Tensor, Tensor]:
+        """Per-run draws: normals (R, 2, B, 1+n, da) and uniform actions (R, B, n, da)."""
+        n, da = self.cfg.n_sampled_actions, self.act_dim
+        normals, uniforms = [], []
+        for gen in self.generators:
+            normals.append(torch.randn((2, rows, 1 + n, da), generator=gen, device=self.device))
+            uniforms.append(torch.rand((rows, n, da), generator=gen, device=self.device))
+        return torch.stack(normals), torch.stack(uniforms) * 2.0 - 1.0
+
+    # -- training --------------------------------------------------------------------------
+
+    def losses(self, batch: Batch) -> tuple[Tensor, dict[str, Tensor]]:
+        """Summed loss (scalar, for backward) and detached per-run metrics (R,)."""
+        cfg = self.cfg
+        x, xn = self._states(batch.obs, batch.task), self._states(batch.next_obs, batch.task)
+        normals, uniform = self._noise(batch.obs.shape[1])
+        alpha = self.log_alpha.exp().detach()
+
+        mean, log_std = self._policy(x)
+        a_pi, logp_pi = squashed_sample(mean, log_std, normals[:, 0, :, 0])
+        with torch.no_grad():
+            mean_n, log_std_n = self._policy(xn)
+            a_next, logp_next = squashed_sample(mean_n, log_std_n, normals[:, 1, :, 0])
+            q_next = self._q(self.target, xn, a_next.unsqueeze(2)).amin(1).squeeze(-1)
+            y = td_target(
+                batch.reward,
+                batch.terminal,
+                q_next,
+                logp_next,
+                alpha,
+                cfg.discount,
+                cfg.backup_entropy,
+            )
+            a_cur, logp_cur = squashed_sample(
+                mean.detach().unsqueeze(2), log_std.detach().unsqueeze(2), normals[:, 0, :, 1:]
+            )
+            a_nxt, logp_nxt = squashed_sample(
+                mean_n.unsqueeze(2), log_std_n.unsqueeze(2), normals[:, 1, :, 1:]
+            )
+            log_uniform = torch.full_like(logp_cur, -self.act_dim * math.log(2.0))
+            log_dens = torch.cat([log_uniform, logp_cur, logp_nxt], dim=-1)  # (R, B, 3n)
+
+        actions = torch.cat([batch.action.unsqueeze(2), uniform, a_cur, a_nxt], dim=2)
+        q_all = self._q(self.critic, x, actions)  # (R, 2, B, 1 + 3n)
+        q_data = q_all[..., 0]
+        gaps = cql_penalty(q_all[..., 1:], log_dens, q_data, batch.weight, cfg.cql_temperature)
+        loss_q = q_loss(q_data, y, batch.weight)
+        alpha_prime = None
+        if cfg.cql_lagrange:
+            alpha_prime = self.log_alpha_prime.exp().clamp(0.0, ALPHA_PRIME_MAX).detach()
+        loss_cql = conservative_loss(gaps, cfg.cql_alpha, alpha_prime, cfg.target_action_gap)
+
+        q_pi = self._q(self.critic, x, a_pi.unsqueeze(2), detach=True).amin(1).squeeze(-1)
+        loss_pi = policy_loss(logp_pi, q_pi, alpha, batch.weight)
+        loss_alpha = alpha_loss(self.log_alpha, logp_pi.detach(), self.target_entropy)
+        total = loss_q + loss_cql + loss_pi + loss_alpha
+        if cfg.cql_lagrange:
+            total = total + alpha_prime_loss(
+                self.log_alpha_prime, gaps.detach(), cfg.cql_alpha, cfg.target_action_gap
+            )
+        metrics = {
+            "q_loss": loss_q,
+            "cql_penalty": loss_cql,
+            "cql_gap": gaps.mean(-1),
+            "policy_loss": loss_pi,
+            "alpha_loss": loss_alpha,
+            "alpha": alpha,
+            "q_mean": q_data.mean((1, 2)),
+            "q_target_mean": y.mean(-1),
+            "entropy": -logp_pi.mean(-1),
+        }
+        if cfg.cql_lagrange:
+            metrics["alpha_prime"] = alpha_prime
+        return total.sum(), {k: v.detach() for k, v in metrics.items()}
+
+    def update(self, batch: Batch) -> dict[str, Tensor]:
+        """One gradient step of every run on ``batch`` (R, B, ...); returns metrics (R,)."""
+        total, metrics = self.losses(batch)
+        self.optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        self.optimizer.step()
+        with torch.no_grad():
+            torch._foreach_lerp_(
+                list(self.target.parameters()), list(self.critic.parameters()), self.cfg.polyak
+            )
+        self.steps_done += 1
+        return metrics
+
+    # -- inference -------------------------------------------------------------------------
+
+    @torch.no_grad()
+    def act(self, obs: Tensor, task: Tensor, deterministic: bool = True) -> Tensor:
+        """Actions for obs (R, N, obs_dim), task (R, N) int64 -> (R, N, act_dim) float32."""
+        mean, log_std = self._policy(self._states(obs.float(), task))
+        if deterministic:
+            return torch.tanh(mean)
+        noise = torch.stack(
+            [torch.randn(mean.shape[1:], generator=g, device=self.device) for g in self.generators]
+        )
+        return squashed_sample(mean, log_std, noise)[0]
+
+    @torch.no_grad()
+    def q(self, obs: Tensor, action: Tensor, task: Tensor) -> Tensor:
+        """Min over the twin critics: obs (R, N, obs_dim), action (R, N, act_dim) -> (R, N)."""
+        x = self._states(obs.float(), task)
+        return self._q(self.critic, x, action.float().unsqueeze(2)).amin(1).squeeze(-1)
+
+    # -- state -----------------------------------------------------------------------------
+
+    def state_dict(self) -> dict[str, object]:
+        """Tensors and plain containers only (loadable with ``weights_only=True``)."""
+        return {
+            "n_runs": self.n_runs,
+            "seeds": list(self.seeds),
+            "steps_done": self.steps_done,
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
+            "target": self.target.state_dict(),
+            "log_alpha": self.log_alpha.detach().clone(),
+            "log_alpha_prime": self.log_alpha_prime.detach().clone(),
+            "optimizer": self.optimizer.state_dict(),
+            "generators": [g.get_state() for g in self.generators],
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore a :meth:`state_dict` (or a :meth:`run_state_dict` into an R=1 model)."""
+        if state["n_runs"] != self.n_runs:
+            raise ValueError(f"state has {state['n_runs']} runs, model has {self.n_runs}")
+        self.actor.load_state_dict(state["actor"])
+        self.critic.load_state_dict(state["critic"])
+        self.target.load_state_dict(state["target"])
+        with torch.no_grad():
+            self.log_alpha.copy_(state["log_alpha"])
+            self.log_alpha_prime.copy_(state["log_alpha_prime"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        for gen, gen_state in zip(self.generators, state["generators"], strict=True):
+            gen.set_state(gen_state)
+        self.seeds = list(state["seeds"])
+        self.steps_done = int(state["steps_done"])
+
+    def run_state_dict(self, run: int) -> dict[str, object]:
+        """The state of run ``run`` alone, shaped as an R=1 model's :meth:`state_dict`."""
+        full = self.state_dict()
+
+        def pick(tensors: dict[str, Tensor]) -> dict[str, Tensor]:
+            return {k: v[run : run + 1].clone() for k, v in tensors.items()}
+
+        optim = full["optimizer"]
+        assert isinstance(optim, dict)
+        optim_state = {
+            idx: {k: (v if k == "step" else v[run : run + 1].clone()) for k, v in s.items()}
+            for idx, s in optim["state"].items()
+        }
+        return {
+            **full,
+            "n_runs": 1,
+            "seeds": [self.seeds[run]],
+            "actor": pick(self.actor.state_dict()),
+            "critic": pick(self.critic.state_dict()),
+            "target": pick(self.target.state_dict()),
+            "log_alpha": self.log_alpha.detach()[run : run + 1].clone(),
+            "log_alpha_prime": self.log_alpha_prime.detach()[run : run + 1].clone(),
+            "optimizer": {"state": optim_state, "param_groups": optim["param_groups"]},
+            "generators": [self.generators[run].get_state()],
+        }
+
+    def critic_layers(self, run: int) -> Iterator[tuple[Tensor, Tensor]]:
+        """(weight (2, in, out), bias (2, out)) of each critic layer of one run, on CPU fp32."""
+        for w, b in self.critic.layers(detach=True):
+            yield w[run].float().cpu().clone(), b[run].float().cpu().clone()
+
+
+def _noise_seed(seed: int) -> int:
+    """A seed for the action-noise stream, distinct from the initialisation stream."""
+    return (seed * 1_000_003 + 12_345) % (2**63)

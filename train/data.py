@@ -1,0 +1,289 @@
+"""Effective datasets written by ``relabel build``, and the stratified batch sampler.
+
+Reads ``OUT/manifest.json`` and ``OUT/<policy>/<task>.parquet`` with pyarrow alone (no
+``relabel`` import). All tasks' rows live in one set of tensors, task after task, own rows
+before shared rows inside a task::
+
+    row index:  0 ........ own_0-1 | own_0 ... own_0+sh_0-1 | own_0+sh_0 ......
+    content:    task 0 own rows    | task 0 shared rows     | task 1 own rows ...
+
+A batch takes ``batch_per_task`` rows per task: ``round(shared_fraction * batch_per_task)``
+from the task's shared rows (none if the task has no shared rows, all if it has no own rows)
+and the rest from its own rows, uniformly with replacement.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import torch
+from torch import Tensor
+
+from train.config import TrainError
+from train.cql import Batch
+
+MANIFEST_VERSION = 1
+COLUMNS = ("obs", "action", "next_obs", "reward", "terminal", "weight", "shared")
+
+
+class DataError(TrainError):
+    """An effective dataset is missing, incomplete or inconsistent with its manifest."""
+
+
+@dataclass
+class TaskRows:
+    """One task's effective dataset, own rows first (numpy, in file order permuted by ``order``)."""
+
+    obs: np.ndarray  # (n, obs_dim) float32
+    actions: np.ndarray  # (n, act_dim) float32
+    next_obs: np.ndarray  # (n, obs_dim) float32
+    rewards: np.ndarray  # (n,) float32, raw units
+    terminals: np.ndarray  # (n,) float32 in {0, 1}
+    weights: np.ndarray  # (n,) float32, of the round in use
+    file_weights: np.ndarray  # (n,) float32, as written in the task file (round 0)
+    n_own: int
+    n_shared: int
+    order: np.ndarray  # (n,) int64: file row of each stored row (own rows, then shared)
+
+
+@dataclass
+class Dataset:
+    """The effective datasets of one sharing policy, every task."""
+
+    out_dir: Path
+    policy: str
+    manifest: dict[str, Any]
+    tasks: list[str]
+    obs_dim: int
+    act_dim: int
+    rows: list[TaskRows]
+    round: int
+
+
+def read_manifest(out_dir: str | Path) -> dict[str, Any]:
+    """Parse and check ``OUT/manifest.json``.
+
+    Raises:
+        DataError: missing (an incomplete build), unreadable or of another format version.
+    """
+    path = Path(out_dir) / "manifest.json"
+    if not path.is_file():
+        raise DataError(f"{path}: not found (not a complete `relabel build` output)")
+    try:
+        manifest = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise DataError(f"{path}: cannot read manifest ({err})") from None
+    version = manifest.get("format_version")
+    if version != MANIFEST_VERSION:
+        raise DataError(f"{path}: format_version {version!r}, expected {MANIFEST_VERSION}")
+    for key in ("obs_dim", "act_dim", "tasks", "policies"):
+        if key not in manifest:
+            raise DataError(f"{path}: missing key {key!r}")
+    return manifest
+
+
+def round_dir(out_dir: str | Path, policy: str, round_index: int) -> Path:
+    """Folder of the weights of round ``round_index`` (>= 1) of a policy."""
+    return Path(out_dir) / policy / "rounds" / str(round_index)
+
+
+def latest_round(out_dir: str | Path, policy: str, tasks: list[str]) -> int:
+    """Highest round whose weight files exist for every task; 0 when there is none."""
+    root = Path(out_dir) / policy / "rounds"
+    done = [
+        int(p.name)
+        for p in root.glob("*")
+        if p.name.isdigit() and all((p / f"{t}.parquet").is_file() for t in tasks)
+    ]
+    return max(done, default=0)
+
+
+def load_dataset(out_dir: str | Path, policy: str, round: int | None = None) -> Dataset:
+    """Load a policy's effective datasets into memory.
+
+    Args:
+        out_dir: a ``relabel build`` output folder.
+        policy: sharing policy name in the manifest (``none``, ``uds``, ...).
+        round: weights to use: 0 = the weights in the task files, k = round k's files,
+            None = the latest complete round (0 if there is none).
+
+    Raises:
+        DataError: missing files, columns or policy; shapes that disagree with the manifest.
+    """
+    out_dir = Path(out_dir)
+    manifest = read_manifest(out_dir)
+    tasks = list(manifest["tasks"])
+    if policy not in manifest["policies"]:
+        known = ", ".join(sorted(manifest["policies"]))
+        raise DataError(f"{out_dir / 'manifest.json'}: no policy {policy!r} (has: {known})")
+    files = manifest["policies"][policy].get("files", {}).get("parquet", {})
+    obs_dim, act_dim = int(manifest["obs_dim"]), int(manifest["act_dim"])
+    rows = []
+    for task in tasks:
+        rel = files.get(task, f"{policy}/{task}.parquet")
+        rows.append(_read_task(out_dir / rel, obs_dim, act_dim))
+    chosen = latest_round(out_dir, policy, tasks) if round is None else round
+    dataset = Dataset(out_dir, policy, manifest, tasks, obs_dim, act_dim, rows, 0)
+    if chosen:
+        apply_round(dataset, chosen)
+    return dataset
+
+
+def apply_round(dataset: Dataset, round_index: int) -> None:
+    """Replace the row weights by those of round ``round_index`` (0 = the task files' own)."""
+    for task, rows in zip(dataset.tasks, dataset.rows, strict=True):
+        if round_index == 0:
+            rows.weights = rows.file_weights.copy()
+            continue
+        path = round_dir(dataset.out_dir, dataset.policy, round_index) / f"{task}.parquet"
+        weights = _read_column(path, "weight").astype(np.float32)
+        if weights.shape != rows.order.shape:
+            raise DataError(f"{path}: {weights.shape[0]} weights for {rows.order.shape[0]} rows")
+        rows.weights = weights[rows.order]
+    dataset.round = round_index
+
+
+def _read_column(path: Path, name: str) -> np.ndarray:
+    if not path.is_file():
+        raise DataError(f"{path}: not found")
+    try:
+        table = pq.read_table(path, columns=[name])
+    except (pa.ArrowInvalid, KeyError) as err:
+        raise DataError(f"{path}: cannot read column {name!r} ({err})") from None
+    return table.column(name).to_numpy()
+
+
+def _read_task(path: Path, obs_dim: int, act_dim: int) -> TaskRows:
+    if not path.is_file():
+        raise DataError(f"{path}: not found")
+    try:
+        table = pq.read_table(path)
+    except pa.ArrowInvalid as err:
+        raise DataError(f"{path}: not a parquet file ({err})") from None
+    missing = [c for c in COLUMNS if c not in table.column_names]
+    if missing:
+        raise DataError(f"{path}: missing columns {missing}")
+    shared = table.column("shared").to_numpy().astype(bool)
+    order = np.argsort(shared, kind="stable")  # own rows first, each in file order
+
+    def vectors(name: str, dim: int) -> np.ndarray:
+        column = table.column(name).combine_chunks()
+        values = column.flatten().to_numpy(zero_copy_only=False).astype(np.float32)
+        if values.shape[0] != dim * len(table):
+            raise DataError(f"{path}: column {name!r} is not {dim} values per row")
+        return values.reshape(len(table), dim)[order]
+
+    def scalars(name: str) -> np.ndarray:
+        return table.column(name).to_numpy().astype(np.float32)[order]
+
+    n_shared = int(shared.sum())
+    weights = scalars("weight")
+    return TaskRows(
+        obs=vectors("obs", obs_dim),
+        actions=vectors("action", act_dim),
+        next_obs=vectors("next_obs", obs_dim),
+        rewards=scalars("reward"),
+        terminals=scalars("terminal"),
+        weights=weights,
+        file_weights=weights.copy(),
+        n_own=len(table) - n_shared,
+        n_shared=n_shared,
+        order=order.astype(np.int64),
+    )
+
+
+class StratifiedSampler:
+    """Per task, ``batch_per_task`` rows: a shared part and an own part, with replacement.
+
+    Args:
+        dataset: the loaded effective datasets.
+        batch_per_task: rows per task per batch.
+        shared_fraction: fraction of a task's rows from its shared rows.
+        weight_own_prob: probability that an own row keeps its stored weight (else weight 1).
+        reward_scale, reward_bias: rewards are returned as ``scale * r + bias``.
+        seed: seed of the sampler's own generator.
+        device: where the rows and the batches live.
+    """
+
+    def __init__(
+        self,
+        dataset: Dataset,
+        batch_per_task: int,
+        shared_fraction: float = 0.5,
+        weight_own_prob: float = 0.0,
+        reward_scale: float = 1.0,
+        reward_bias: float = 0.0,
+        seed: int = 0,
+        device: str | torch.device = "cpu",
+    ) -> None:
+        self.device = torch.device(device)
+        self.batch_per_task, self.weight_own_prob = batch_per_task, weight_own_prob
+        for task, rows in zip(dataset.tasks, dataset.rows, strict=True):
+            if rows.n_own + rows.n_shared == 0:
+                raise DataError(f"{dataset.out_dir}/{dataset.policy}: task {task!r} has no rows")
+        n_own = np.array([r.n_own for r in dataset.rows])
+        n_shared = np.array([r.n_shared for r in dataset.rows])
+        k_shared = np.where(n_shared > 0, round(shared_fraction * batch_per_task), 0)
+        k_shared = np.where(n_own == 0, batch_per_task, k_shared)
+        starts = np.concatenate([[0], np.cumsum(n_own + n_shared)[:-1]])
+        n_tasks = len(dataset.rows)
+
+        def put(values: np.ndarray) -> Tensor:
+            return torch.as_tensor(values, device=self.device)
+
+        cat = np.concatenate
+        self.obs = put(cat([r.obs for r in dataset.rows]))
+        self.actions = put(cat([r.actions for r in dataset.rows]))
+        self.next_obs = put(cat([r.next_obs for r in dataset.rows]))
+        raw = cat([r.rewards for r in dataset.rows])
+        self.rewards = put((reward_scale * raw + reward_bias).astype(np.float32))
+        self.terminals = put(cat([r.terminals for r in dataset.rows]))
+        self.set_weights(dataset)
+        slots = np.arange(batch_per_task)[None, :]  # slot j of task t is shared if j < k_t
+        in_shared = slots < k_shared[:, None]  # (T, bpt)
+        self.is_shared = put(in_shared)
+        self.pool_start = put(np.where(in_shared, (starts + n_own)[:, None], starts[:, None]))
+        self.pool_size = put(np.where(in_shared, n_shared[:, None], n_own[:, None]))
+        self.task = put(np.repeat(np.arange(n_tasks), batch_per_task)).long()
+        self.k_shared = k_shared
+        self.generator = torch.Generator(self.device).manual_seed(seed)
+
+    def set_weights(self, dataset: Dataset) -> None:
+        """Take the row weights of ``dataset`` (after :func:`apply_round`)."""
+        weights = np.concatenate([r.weights for r in dataset.rows]).astype(np.float32)
+        self.weights = torch.as_tensor(weights, device=self.device)
+
+    def sample(self) -> Batch:
+        """One batch of ``n_tasks * batch_per_task`` rows, shapes ``(B, ...)``, task-major."""
+        u = torch.rand(self.pool_size.shape, generator=self.generator, device=self.device)
+        offsets = (u * self.pool_size).long().clamp_max_(self.pool_size - 1)
+        index = (self.pool_start + offsets).reshape(-1)
+        weights = self.weights[index]
+        own = ~self.is_shared.reshape(-1)
+        if self.weight_own_prob > 0:
+            coin = torch.rand(own.shape, generator=self.generator, device=self.device)
+            own = own & (coin >= self.weight_own_prob)
+        weights = torch.where(own, torch.ones_like(weights), weights)
+        return Batch(
+            obs=self.obs[index],
+            action=self.actions[index],
+            reward=self.rewards[index],
+            next_obs=self.next_obs[index],
+            terminal=self.terminals[index],
+            weight=weights,
+            task=self.task,
+        )
+
+    def state(self) -> Tensor:
+        """RNG state (uint8 tensor) for checkpoints."""
+        return self.generator.get_state()
+
+    def load_state(self, state: Tensor) -> None:
+        """Restore :meth:`state`."""
+        self.generator.set_state(state)
