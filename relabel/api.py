@@ -242,15 +242,16 @@ def write_oracle_file(out_dir: Path, kind: str, task: str, oracle: np.ndarray) -
 
 
 def rescore(out: str | Path, policy: str, critic: str | Path, *, round: int | None = None,
-            steps: int = 1, progress: Callable[[str, int], Progress] | None = None
-            ) -> dict[str, Any]:
+            steps: int = 1, progress: Callable[[str, int], Progress] | None = None,
+            rounds_dir: str | Path | None = None) -> dict[str, Any]:
     """Score every row of a cds/cuds build with a critic artifact and write a weights round.
 
     See :mod:`relabel.scoring` for the weights and :mod:`relabel.rounds` for the files.
     """
     from relabel.rounds import rescore_policy
 
-    return rescore_policy(Path(out), policy, critic, round=round, steps=steps, progress=progress)
+    return rescore_policy(Path(out), policy, critic, round=round, steps=steps, progress=progress,
+                          rounds_dir=Path(rounds_dir) if rounds_dir is not None else None)
 
 
 def write_json(path: Path, obj: Any) -> None:

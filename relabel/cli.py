@@ -82,12 +82,23 @@ def build(
 
 
 @app.command()
-def inspect(out_dir: Annotated[Path, typer.Argument(help="A build folder.")]) -> None:
-    """Per policy and task: rows own/shared, reward sums, oracle success of shared rows."""
+def inspect(
+    out_dir: Annotated[Path, typer.Argument(help="A build folder.")],
+    rounds: Annotated[Path | None, typer.Option(
+        help="A training run's rounds folder (RUN_DIR/rounds) to show instead of the build's.")] = None,
+    policy: Annotated[str, typer.Option(help="Policy of --rounds.")] = "cuds",
+) -> None:
+    """Per policy and task: rows own/shared, reward sums, oracle success of shared rows, rounds."""
     from relabel import api
+    from relabel.rounds import read_rounds
 
     with errors():
         manifest = api.read_manifest(out_dir)
+        if rounds is not None:
+            for entry in manifest["policies"].values():
+                entry["rounds"] = []
+            if policy in manifest["policies"]:
+                manifest["policies"][policy]["rounds"] = read_rounds(out_dir, policy, rounds)
     _print_policies(manifest, title=f"{out_dir} (spec {manifest['spec']['name']})")
     _print_rounds(manifest)
 
@@ -99,13 +110,16 @@ def rescore(
     critic: Annotated[Path, typer.Option(help="Critic artifact folder (critic.pt + critic.json).")],
     round: Annotated[int | None, typer.Option("--round", help="Round to write (default: next).")] = None,
     steps: Annotated[int, typer.Option(help="Training steps since the previous round (for tau).")] = 1,
+    rounds_dir: Annotated[Path | None, typer.Option(
+        help="Write rounds here (a run's own folder) instead of OUT/<policy>/rounds.")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q")] = False,
 ) -> None:
     """CUDS/CDS weights of every row from a checkpointed critic, as a new round."""
     from relabel import api
 
     with errors(), row_progress(quiet) as progress:
-        record = api.rescore(out_dir, policy, critic, round=round, steps=steps, progress=progress)
+        record = api.rescore(out_dir, policy, critic, round=round, steps=steps, progress=progress,
+                             rounds_dir=rounds_dir)
     with errors():
         manifest = api.read_manifest(out_dir)
     _print_rounds({"policies": {policy: {"rounds": [record]}}, "tasks": manifest["tasks"]})

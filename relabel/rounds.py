@@ -8,6 +8,7 @@ interrupted rescore leaves earlier rounds as they were.
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 from collections.abc import Callable, Iterator
@@ -33,13 +34,26 @@ from relabel.writers.parquet import write_parquet
 RESCORED = ("cds", "cuds")
 
 
-def round_dir(out: Path, policy: str, k: int) -> Path:
-    return out / policy / "rounds" / str(k)
+ROUNDS_FILE = "rounds.json"
 
 
-def latest_round(manifest: dict[str, Any], policy: str) -> int:
-    rounds = manifest["policies"][policy].get("rounds") or []
-    return max((r["round"] for r in rounds), default=0)
+def round_dir(out: Path, policy: str, k: int, rounds_dir: Path | None = None) -> Path:
+    return (rounds_dir or out / policy / "rounds") / str(k)
+
+
+def read_rounds(out: Path, policy: str, rounds_dir: Path | None = None) -> list[dict[str, Any]]:
+    """Round records: the manifest's, or those of a run's own rounds folder."""
+    from relabel.api import read_manifest
+
+    if rounds_dir is None:
+        return list(read_manifest(out)["policies"][policy].get("rounds") or [])
+    path = rounds_dir / ROUNDS_FILE
+    if not path.exists():
+        return []
+    try:
+        return list(json.loads(path.read_text()))
+    except json.JSONDecodeError as exc:
+        raise OutputError(f"{path}: not valid JSON ({exc})") from None
 
 
 def _obs_action_batches(path: Path, batch_rows: int) -> Iterator[tuple[np.ndarray, np.ndarray]]:
@@ -74,8 +88,14 @@ def rescore_policy(
     steps: int = 1,
     progress: Callable[[str, int], Callable[[int], None]] | None = None,
     batch_rows: int = SCORE_BATCH,
+    rounds_dir: Path | None = None,
 ) -> dict[str, Any]:
-    """Write round ``round`` (default: the next one) of ``policy`` and list it in the manifest."""
+    """Write round ``round`` (default: the next one) of ``policy`` and record it.
+
+    Rounds go to ``OUT/<policy>/rounds`` and are listed in the manifest, or, with
+    ``rounds_dir`` (a training run's own folder, so runs with different critics never share
+    weights), to ``rounds_dir/<k>`` and listed in ``rounds_dir/rounds.json``.
+    """
     from relabel.api import MANIFEST, read_manifest, write_json
 
     manifest = read_manifest(out)
@@ -87,11 +107,13 @@ def rescore_policy(
     critic = load_critic(critic_path)
     _check_critic(critic, manifest, critic_path)
     entry = manifest["policies"][policy]
-    k = round if round is not None else latest_round(manifest, policy) + 1
+    records = read_rounds(out, policy, rounds_dir)
+    k = round if round is not None else max((r["round"] for r in records), default=0) + 1
     if k < 1:
         raise OutputError(f"--round {k}: rounds start at 1 (round 0 is the build itself)")
-    previous = {r["round"]: r for r in entry.get("rounds") or []}.get(k - 1)
-    final = round_dir(out, policy, k)
+    previous = {r["round"]: r for r in records}.get(k - 1)
+    final = round_dir(out, policy, k, rounds_dir)
+    final.parent.mkdir(parents=True, exist_ok=True)
     tmp = final.with_name(f".tmp-{k}-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     tasks: dict[str, Any] = {}
@@ -125,9 +147,12 @@ def rescore_policy(
         raise
     record = {"round": k, "steps": steps, "critic": str(critic_path),
               "critic_step": critic.meta.get("step"), "tasks": tasks}
-    entry["rounds"] = [r for r in entry.get("rounds") or [] if r["round"] != k] + [record]
-    entry["rounds"].sort(key=lambda r: r["round"])
-    write_json(out / MANIFEST, manifest)
+    records = sorted([r for r in records if r["round"] != k] + [record], key=lambda r: r["round"])
+    if rounds_dir is None:
+        entry["rounds"] = records
+        write_json(out / MANIFEST, manifest)
+    else:
+        write_json(rounds_dir / ROUNDS_FILE, records)
     return record
 
 
@@ -138,11 +163,12 @@ def _advancing(batches: Iterator[tuple[np.ndarray, np.ndarray]], advance: Callab
         advance(len(obs))
 
 
-def read_round_weights(out: Path, policy: str, task: str, k: int) -> np.ndarray:
+def read_round_weights(out: Path, policy: str, task: str, k: int,
+                       rounds_dir: Path | None = None) -> np.ndarray:
     """(m,) float32 weights of round k (round 0: the build's own ``weight`` column)."""
     if k == 0:
         return pq.read_table(out / policy / f"{task}.parquet", columns=["weight"]).column(0).to_numpy()
-    path = round_dir(out, policy, k) / f"{task}.parquet"
+    path = round_dir(out, policy, k, rounds_dir) / f"{task}.parquet"
     if not path.exists():
         raise OutputError(f"{path}: no such round file")
     return pq.read_table(path, columns=["weight"]).column(0).to_numpy()

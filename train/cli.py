@@ -78,7 +78,7 @@ def fit(
         saved = folder / "config.json"
         if resume and config is None and saved.is_file():
             cfg = make_config(profile.value, saved, **overrides)
-        hook = relabel_rescore_hook(out, policy.value) if cfg.rescore_every else None
+        hook = relabel_rescore_hook(out, policy.value, folder) if cfg.rescore_every else None
         result = fit_run(out, policy.value, cfg, folder, resume, not quiet, hook)
     except TrainError as err:
         _fail(err)

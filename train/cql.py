@@ -31,6 +31,7 @@ from train.config import TrainConfig
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 ALPHA_PRIME_MAX = 1e6
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
+ALL = slice(None)
 
 
 @dataclass
@@ -50,6 +51,10 @@ class Batch:
         """Stack per-run batches ``(B, ...)`` into one ``(R, B, ...)`` batch."""
         names = Batch.__dataclass_fields__
         return Batch(**{n: torch.stack([getattr(b, n) for b in batches]) for n in names})
+
+    def select(self, runs: slice) -> Batch:
+        """The rows of some runs (views)."""
+        return Batch(**{n: getattr(self, n)[runs] for n in Batch.__dataclass_fields__})
 
 
 # ---------------------------------------------------------------------------------------------
@@ -171,9 +176,7 @@ class StackedMLP(nn.Module):
         self.weights = nn.ParameterList(
             [nn.Parameter(torch.empty(n_runs, n_members, i, o)) for i, o in pairs]
         )
-        self.biases = nn.ParameterList(
-            [nn.Parameter(torch.empty(n_runs, n_members, o)) for _, o in pairs]
-        )
+        self.biases = nn.ParameterList([nn.Parameter(torch.empty(n_runs, n_members, o)) for _, o in pairs])
 
     @torch.no_grad()
     def reset_run(self, run: int, generator: torch.Generator) -> None:
@@ -184,22 +187,34 @@ class StackedMLP(nn.Module):
                 for p in (w[run, k], b[run, k]):
                     p.copy_(torch.rand(p.shape, generator=generator) * 2 * bound - bound)
 
-    def layers(self, detach: bool = False) -> list[tuple[Tensor, Tensor]]:
-        """(weight, bias) per layer, optionally detached (gradients flow to inputs only)."""
-        pairs = list(zip(self.weights, self.biases, strict=True))
+    def layers(self, detach: bool = False, runs: slice = ALL) -> list[tuple[Tensor, Tensor]]:
+        """(weight, bias) per layer of some runs, optionally detached (gradients to inputs only)."""
+        pairs = [(w[runs], b[runs]) for w, b in zip(self.weights, self.biases, strict=True)]
         return [(w.detach(), b.detach()) for w, b in pairs] if detach else pairs
 
-    def forward(self, x: Tensor, detach: bool = False) -> Tensor:
-        """x (R*K, N, in) -> (R*K, N, out)."""
-        return run_layers(x, self.layers(detach))
+    def forward(self, x: Tensor, detach: bool = False, runs: slice = ALL) -> Tensor:
+        """x (R*K, N, in) -> (R*K, N, out), R the number of runs selected by ``runs``."""
+        return run_layers(x, self.layers(detach, runs))
 
 
 def run_layers(h: Tensor, layers: Sequence[tuple[Tensor, Tensor]]) -> Tensor:
-    """Apply stacked layers to h (M, N, in), M = R*K; ReLU between layers, none at the end."""
+    """Apply stacked layers to h (M, N, in), M = R*K; ReLU between layers, none at the end.
+
+    A matmul, then in-place bias and ReLU (faster than baddbmm's beta=1 pass, and safe for
+    autograd: the matmul's backward needs only its inputs). On CPU each member runs its own
+    ``mm`` (faster there than one ``bmm``); elsewhere one ``bmm`` covers all members.
+    """
+    if h.device.type == "cpu":
+        members = list(h.unbind(0))
+        for i, (w, b) in enumerate(layers):
+            ws, bs = w.reshape(-1, *w.shape[2:]), b.reshape(-1, b.shape[-1])
+            for j, x in enumerate(members):
+                y = torch.mm(x, ws[j])
+                y = y.add_(bs[j].to(y.dtype))
+                members[j] = F.relu_(y) if i < len(layers) - 1 else y
+        return torch.stack(members)
     for i, (w, b) in enumerate(layers):
         m = w.shape[0] * w.shape[1]
-        # bmm, then in-place bias and ReLU: faster than baddbmm on CPU (no beta=1 pass), and
-        # safe for autograd since bmm's backward needs only its inputs.
         h = torch.bmm(h, w.reshape(m, *w.shape[2:]))
         h = h.add_(b.reshape(m, 1, -1).to(h.dtype))
         if i < len(layers) - 1:
@@ -236,6 +251,9 @@ class CQL:
         n_runs: R, number of stacked runs.
         seeds: one seed per run (default ``cfg.seed + r``).
         device: torch device (default ``cfg.device``).
+        run_chunk: runs per forward/backward pass inside :meth:`update` (same result, different
+            speed). Default: all runs on CUDA (one batched pass), 1 on CPU, where large stacked
+            activations fall out of cache and a run at a time is faster.
     """
 
     def __init__(
@@ -247,6 +265,7 @@ class CQL:
         n_runs: int = 1,
         seeds: Sequence[int] | None = None,
         device: str | torch.device | None = None,
+        run_chunk: int | None = None,
     ) -> None:
         self.cfg = cfg
         self.obs_dim, self.act_dim, self.n_tasks, self.n_runs = obs_dim, act_dim, n_tasks, n_runs
@@ -254,9 +273,7 @@ class CQL:
         if len(self.seeds) != n_runs:
             raise ValueError(f"need {n_runs} seeds, got {len(self.seeds)}")
         self.device = torch.device(device if device is not None else cfg.device)
-        self.target_entropy = (
-            float(cfg.target_entropy) if cfg.target_entropy is not None else -float(act_dim)
-        )
+        self.target_entropy = float(cfg.target_entropy) if cfg.target_entropy is not None else -float(act_dim)
         dx = obs_dim + n_tasks
         self.actor = StackedMLP(n_runs, 1, [dx, *cfg.actor_hidden, 2 * act_dim])
         self.critic = StackedMLP(n_runs, 2, [dx + act_dim, *cfg.critic_hidden, 1])
@@ -279,10 +296,11 @@ class CQL:
             {"params": [self.log_alpha_prime], "lr": cfg.critic_lr if cfg.cql_lagrange else 0.0},
         ]
         self.optimizer = torch.optim.Adam(groups, fused=True)
-        self.generators = [
-            torch.Generator(self.device).manual_seed(_noise_seed(s)) for s in self.seeds
-        ]
+        self.generators = [torch.Generator(self.device).manual_seed(_noise_seed(s)) for s in self.seeds]
         self.steps_done = 0
+        if run_chunk is None:
+            run_chunk = n_runs if self.device.type == "cuda" else 1
+        self.run_chunk = max(1, min(run_chunk, n_runs))
 
     # -- helpers -------------------------------------------------------------------------------
 
@@ -295,42 +313,50 @@ class CQL:
         onehot = F.one_hot(task, self.n_tasks).to(obs.dtype)
         return torch.cat([obs, onehot], dim=-1)
 
-    def _policy(self, x: Tensor) -> tuple[Tensor, Tensor]:
+    def _policy(self, x: Tensor, runs: slice = ALL) -> tuple[Tensor, Tensor]:
         """Mean and clamped log-std, (R, N, act_dim) each, in fp32."""
         with self._autocast():
-            out = self.actor(x)
+            out = self.actor(x, runs=runs)
         mean, log_std = out.float().chunk(2, dim=-1)
         return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
 
-    def _q(self, net: StackedMLP, x: Tensor, actions: Tensor, detach: bool = False) -> Tensor:
+    def _q(
+        self, net: StackedMLP, x: Tensor, actions: Tensor, detach: bool = False, runs: slice = ALL
+    ) -> Tensor:
         with self._autocast():
-            q = critic_values(net.layers(detach), x, actions)
+            q = critic_values(net.layers(detach, runs), x, actions)
         return q.float()
 
-    def _noise(self, rows: int) -> tuple[Tensor, Tensor]:
+    def _noise(self, rows: int, runs: slice) -> tuple[Tensor, Tensor]:
         """Per-run draws: normals (R, 2, B, 1+n, da) and uniform actions (R, B, n, da)."""
         n, da = self.cfg.n_sampled_actions, self.act_dim
         normals, uniforms = [], []
-        for gen in self.generators:
+        for gen in self.generators[runs]:
             normals.append(torch.randn((2, rows, 1 + n, da), generator=gen, device=self.device))
             uniforms.append(torch.rand((rows, n, da), generator=gen, device=self.device))
         return torch.stack(normals), torch.stack(uniforms) * 2.0 - 1.0
 
     # -- training --------------------------------------------------------------------------
 
-    def losses(self, batch: Batch) -> tuple[Tensor, dict[str, Tensor]]:
-        """Summed loss (scalar, for backward) and detached per-run metrics (R,)."""
+    def losses(self, batch: Batch, runs: slice = ALL) -> tuple[Tensor, dict[str, Tensor]]:
+        """Summed loss (scalar, for backward) and detached per-run metrics (R,).
+
+        Args:
+            batch: rows of the selected runs, (R_selected, B, ...).
+            runs: which runs (a slice of range(n_runs)) the batch belongs to.
+        """
         cfg = self.cfg
         x, xn = self._states(batch.obs, batch.task), self._states(batch.next_obs, batch.task)
-        normals, uniform = self._noise(batch.obs.shape[1])
-        alpha = self.log_alpha.exp().detach()
+        normals, uniform = self._noise(batch.obs.shape[1], runs)
+        log_alpha, log_alpha_prime = self.log_alpha[runs], self.log_alpha_prime[runs]
+        alpha = log_alpha.exp().detach()
 
-        mean, log_std = self._policy(x)
+        mean, log_std = self._policy(x, runs)
         a_pi, logp_pi = squashed_sample(mean, log_std, normals[:, 0, :, 0])
         with torch.no_grad():
-            mean_n, log_std_n = self._policy(xn)
+            mean_n, log_std_n = self._policy(xn, runs)
             a_next, logp_next = squashed_sample(mean_n, log_std_n, normals[:, 1, :, 0])
-            q_next = self._q(self.target, xn, a_next.unsqueeze(2)).amin(1).squeeze(-1)
+            q_next = self._q(self.target, xn, a_next.unsqueeze(2), runs=runs).amin(1).squeeze(-1)
             y = td_target(
                 batch.reward,
                 batch.terminal,
@@ -350,22 +376,22 @@ class CQL:
             log_dens = torch.cat([log_uniform, logp_cur, logp_nxt], dim=-1)  # (R, B, 3n)
 
         actions = torch.cat([batch.action.unsqueeze(2), uniform, a_cur, a_nxt], dim=2)
-        q_all = self._q(self.critic, x, actions)  # (R, 2, B, 1 + 3n)
+        q_all = self._q(self.critic, x, actions, runs=runs)  # (R, 2, B, 1 + 3n)
         q_data = q_all[..., 0]
         gaps = cql_penalty(q_all[..., 1:], log_dens, q_data, batch.weight, cfg.cql_temperature)
         loss_q = q_loss(q_data, y, batch.weight)
         alpha_prime = None
         if cfg.cql_lagrange:
-            alpha_prime = self.log_alpha_prime.exp().clamp(0.0, ALPHA_PRIME_MAX).detach()
+            alpha_prime = log_alpha_prime.exp().clamp(0.0, ALPHA_PRIME_MAX).detach()
         loss_cql = conservative_loss(gaps, cfg.cql_alpha, alpha_prime, cfg.target_action_gap)
 
-        q_pi = self._q(self.critic, x, a_pi.unsqueeze(2), detach=True).amin(1).squeeze(-1)
+        q_pi = self._q(self.critic, x, a_pi.unsqueeze(2), True, runs).amin(1).squeeze(-1)
         loss_pi = policy_loss(logp_pi, q_pi, alpha, batch.weight)
-        loss_alpha = alpha_loss(self.log_alpha, logp_pi.detach(), self.target_entropy)
+        loss_alpha = alpha_loss(log_alpha, logp_pi.detach(), self.target_entropy)
         total = loss_q + loss_cql + loss_pi + loss_alpha
         if cfg.cql_lagrange:
             total = total + alpha_prime_loss(
-                self.log_alpha_prime, gaps.detach(), cfg.cql_alpha, cfg.target_action_gap
+                log_alpha_prime, gaps.detach(), cfg.cql_alpha, cfg.target_action_gap
             )
         metrics = {
             "q_loss": loss_q,
@@ -378,22 +404,26 @@ class CQL:
             "q_target_mean": y.mean(-1),
             "entropy": -logp_pi.mean(-1),
         }
-        if cfg.cql_lagrange:
+        if alpha_prime is not None:
             metrics["alpha_prime"] = alpha_prime
         return total.sum(), {k: v.detach() for k, v in metrics.items()}
 
     def update(self, batch: Batch) -> dict[str, Tensor]:
         """One gradient step of every run on ``batch`` (R, B, ...); returns metrics (R,)."""
-        total, metrics = self.losses(batch)
         self.optimizer.zero_grad(set_to_none=True)
-        total.backward()
+        parts = []
+        for start in range(0, self.n_runs, self.run_chunk):
+            runs = slice(start, min(start + self.run_chunk, self.n_runs))
+            total, metrics = self.losses(batch.select(runs), runs)
+            total.backward()  # runs are independent: per-chunk backward = one summed backward
+            parts.append(metrics)
         self.optimizer.step()
         with torch.no_grad():
             torch._foreach_lerp_(
                 list(self.target.parameters()), list(self.critic.parameters()), self.cfg.polyak
             )
         self.steps_done += 1
-        return metrics
+        return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
 
     # -- inference -------------------------------------------------------------------------
 
@@ -443,7 +473,7 @@ class CQL:
             self.log_alpha_prime.copy_(state["log_alpha_prime"])
         self.optimizer.load_state_dict(state["optimizer"])
         for gen, gen_state in zip(self.generators, state["generators"], strict=True):
-            gen.set_state(gen_state)
+            gen.set_state(gen_state.cpu())  # map_location may have moved it
         self.seeds = list(state["seeds"])
         self.steps_done = int(state["steps_done"])
 

@@ -64,6 +64,7 @@ class Dataset:
     act_dim: int
     rows: list[TaskRows]
     round: int
+    rounds_root: Path | None = None  # where weight rounds live; None: OUT/<policy>/rounds
 
 
 def read_manifest(out_dir: str | Path) -> dict[str, Any]:
@@ -88,14 +89,18 @@ def read_manifest(out_dir: str | Path) -> dict[str, Any]:
     return manifest
 
 
-def round_dir(out_dir: str | Path, policy: str, round_index: int) -> Path:
-    """Folder of the weights of round ``round_index`` (>= 1) of a policy."""
-    return Path(out_dir) / policy / "rounds" / str(round_index)
+def round_dir(out_dir: str | Path, policy: str, round_index: int, root: Path | None = None) -> Path:
+    """Folder of the weights of round ``round_index`` (>= 1) of a policy.
+
+    ``root`` is a run's own rounds folder (each CUDS run rescoring with its own critic);
+    by default rounds live in the build, ``OUT/<policy>/rounds``.
+    """
+    return (root or Path(out_dir) / policy / "rounds") / str(round_index)
 
 
-def latest_round(out_dir: str | Path, policy: str, tasks: list[str]) -> int:
+def latest_round(out_dir: str | Path, policy: str, tasks: list[str], root: Path | None = None) -> int:
     """Highest round whose weight files exist for every task; 0 when there is none."""
-    root = Path(out_dir) / policy / "rounds"
+    root = root or Path(out_dir) / policy / "rounds"
     done = [
         int(p.name)
         for p in root.glob("*")
@@ -104,7 +109,9 @@ def latest_round(out_dir: str | Path, policy: str, tasks: list[str]) -> int:
     return max(done, default=0)
 
 
-def load_dataset(out_dir: str | Path, policy: str, round: int | None = None) -> Dataset:
+def load_dataset(
+    out_dir: str | Path, policy: str, round: int | None = None, rounds_root: Path | None = None
+) -> Dataset:
     """Load a policy's effective datasets into memory.
 
     Args:
@@ -112,6 +119,7 @@ def load_dataset(out_dir: str | Path, policy: str, round: int | None = None) -> 
         policy: sharing policy name in the manifest (``none``, ``uds``, ...).
         round: weights to use: 0 = the weights in the task files, k = round k's files,
             None = the latest complete round (0 if there is none).
+        rounds_root: a run's own rounds folder (default: the build's).
 
     Raises:
         DataError: missing files, columns or policy; shapes that disagree with the manifest.
@@ -128,8 +136,8 @@ def load_dataset(out_dir: str | Path, policy: str, round: int | None = None) -> 
     for task in tasks:
         rel = files.get(task, f"{policy}/{task}.parquet")
         rows.append(_read_task(out_dir / rel, obs_dim, act_dim))
-    chosen = latest_round(out_dir, policy, tasks) if round is None else round
-    dataset = Dataset(out_dir, policy, manifest, tasks, obs_dim, act_dim, rows, 0)
+    chosen = latest_round(out_dir, policy, tasks, rounds_root) if round is None else round
+    dataset = Dataset(out_dir, policy, manifest, tasks, obs_dim, act_dim, rows, 0, rounds_root)
     if chosen:
         apply_round(dataset, chosen)
     return dataset
@@ -141,8 +149,13 @@ def apply_round(dataset: Dataset, round_index: int) -> None:
         if round_index == 0:
             rows.weights = rows.file_weights.copy()
             continue
-        path = round_dir(dataset.out_dir, dataset.policy, round_index) / f"{task}.parquet"
-        weights = _read_column(path, "weight").astype(np.float32)
+        path = round_dir(dataset.out_dir, dataset.policy, round_index, dataset.rounds_root)
+        path = path / f"{task}.parquet"
+        # weight_scored carries the critic's weight on own rows too (used with weight_own_prob);
+        # on shared rows it equals weight.
+        names = pq.ParquetFile(path).schema_arrow.names if path.is_file() else []
+        column = "weight_scored" if "weight_scored" in names else "weight"
+        weights = _read_column(path, column).astype(np.float32)
         if weights.shape != rows.order.shape:
             raise DataError(f"{path}: {weights.shape[0]} weights for {rows.order.shape[0]} rows")
         rows.weights = weights[rows.order]

@@ -98,7 +98,10 @@ def fit(
         _check_resumable(config, state["config"], run_dir / "config.json")
     if config.rescore_every and rescore_hook is None:
         raise ConfigError("rescore_every: set, but no rescoring hook was given")
-    dataset = load_dataset(out_dir, policy, round=None if state is None else state["round"])
+    # A run that rescores keeps its rounds in its own folder, so seeds never share weights.
+    rounds_root = run_dir / "rounds" if rescore_hook is not None else None
+    dataset = load_dataset(out_dir, policy, round=None if state is None else state["round"],
+                           rounds_root=rounds_root)
     run_dir.mkdir(parents=True, exist_ok=True)
     save_config(config, run_dir / "config.json")
     _write_json(run_dir / "run.json", {"out_dir": str(Path(out_dir).resolve()), "policy": policy})
@@ -171,7 +174,7 @@ class _Trainer:
         sums: dict[str, torch.Tensor] = {}
         count, tick = 0, time.perf_counter()
         with bar if bar is not None else nullcontext():
-            task = bar.add_task("train", total=cfg.steps, completed=self.step, info="") if bar else 0
+            task = bar.add_task("train", total=cfg.steps, completed=self.step, info="") if bar else None
             try:
                 while self.step < cfg.steps:
                     metrics = self.model.update(Batch.stack([self.sampler.sample()]))
@@ -185,7 +188,7 @@ class _Trainer:
                         self._log_train(sums, count, now - tick)
                         sums, count, tick = {}, 0, now
                     self._periodic()
-                    if bar is not None:
+                    if bar is not None and task is not None:
                         bar.update(task, advance=1, info=self._info())
             except KeyboardInterrupt:
                 self.checkpoint()
@@ -229,7 +232,8 @@ class _Trainer:
         export_critic(self.model, 0, critic_dir, self.dataset.tasks, self.dataset.policy, self.step)
         assert self.rescore_hook is not None
         self.rescore_hook(self.step, critic_dir)
-        new_round = latest_round(self.dataset.out_dir, self.dataset.policy, self.dataset.tasks)
+        new_round = latest_round(self.dataset.out_dir, self.dataset.policy, self.dataset.tasks,
+                                 self.dataset.rounds_root)
         apply_round(self.dataset, new_round)
         self.sampler.set_weights(self.dataset)
         self._append({"step": self.step, "event": "rescore", "round": new_round})
@@ -342,19 +346,25 @@ def evaluate_run(run_dir: str | Path, episodes: int | None = None, progress: boo
     return doc
 
 
-def relabel_rescore_hook(out_dir: str | Path, policy: str) -> RescoreHook:
-    """Hook that rescores ``policy``'s shared rows with the exported critic via ``relabel.api``.
+def relabel_rescore_hook(out_dir: str | Path, policy: str, run_dir: str | Path) -> RescoreHook:
+    """Hook that rescores ``policy``'s rows with the exported critic via ``relabel.api``.
 
-    It writes the next weights round into ``out_dir``; :func:`fit` then reloads the weights.
+    It writes the next weights round into ``RUN_DIR/rounds`` (see ``relabel rescore``);
+    :func:`fit` then reloads the weights. The tau running average advances by the number of
+    updates since the previous round.
     """
+    last = {"step": 0}
 
     def hook(step: int, critic_dir: Path) -> None:
         from relabel import api  # the public library API is the only relabel code train uses
+        from relabel.errors import RelabelError
 
-        rescore = getattr(api, "rescore", None)
-        if rescore is None:
-            raise TrainError("relabel.api.rescore is not available in this relabel version")
-        rescore(out_dir, critic=critic_dir, policies=[policy], progress=False)
+        try:
+            api.rescore(out_dir, policy, critic_dir, steps=max(1, step - last["step"]),
+                        rounds_dir=Path(run_dir) / "rounds")
+        except RelabelError as exc:
+            raise TrainError(str(exc)) from None
+        last["step"] = step
 
     return hook
 

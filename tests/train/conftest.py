@@ -115,11 +115,15 @@ def write_fake_out(root: Path, sizes: tuple[int, ...] = (60, 40, 30), seed: int 
     return root
 
 
-def write_round(root: Path, policy: str, round_index: int, seed: int = 0) -> list[np.ndarray]:
-    """Random weights for every task of ``policy`` as round ``round_index``; returns them."""
+def write_round(root: Path, policy: str, round_index: int, seed: int = 0,
+                rounds_root: Path | None = None) -> list[np.ndarray]:
+    """Random weights for every task of ``policy`` as round ``round_index``; returns them.
+
+    Rounds go to ``root/<policy>/rounds`` or, as a rescoring run writes them, ``rounds_root``.
+    """
     manifest = json.loads((root / "manifest.json").read_text())
     rng = np.random.default_rng(seed)
-    folder = root / policy / "rounds" / str(round_index)
+    folder = (rounds_root or root / policy / "rounds") / str(round_index)
     folder.mkdir(parents=True, exist_ok=True)
     out = []
     for task in manifest["tasks"]:

@@ -197,10 +197,11 @@ def test_zero_weight_removes_a_row(gen, piece):
 # --- the stacked model ----------------------------------------------------------------------
 
 
-def test_ensemble_equals_separate_runs(gen):
+@pytest.mark.parametrize("run_chunk", [1, 2, 3])
+def test_ensemble_equals_separate_runs(gen, run_chunk):
     cfg = small_config(cql_lagrange=True)
     seeds = [3, 11, 5]
-    stacked = CQL(cfg, OBS, ACT, TASKS, n_runs=3, seeds=seeds)
+    stacked = CQL(cfg, OBS, ACT, TASKS, n_runs=3, seeds=seeds, run_chunk=run_chunk)
     singles = [CQL(cfg, OBS, ACT, TASKS, n_runs=1, seeds=[s]) for s in seeds]
     for _ in range(4):
         batch = random_batch(gen, 3, 12)
@@ -217,9 +218,11 @@ def test_ensemble_equals_separate_runs(gen):
             torch.testing.assert_close(mine[r : r + 1], theirs, rtol=1e-4, atol=1e-5)
 
 
-def test_changing_one_runs_data_changes_only_that_run(gen):
+@pytest.mark.parametrize("run_chunk", [1, 3])
+def test_changing_one_runs_data_changes_only_that_run(gen, run_chunk):
     cfg = small_config()
-    a, b = CQL(cfg, OBS, ACT, TASKS, n_runs=3), CQL(cfg, OBS, ACT, TASKS, n_runs=3)
+    a = CQL(cfg, OBS, ACT, TASKS, n_runs=3, run_chunk=run_chunk)
+    b = CQL(cfg, OBS, ACT, TASKS, n_runs=3, run_chunk=run_chunk)
     batch = random_batch(gen, 3, 12)
     other = Batch(**{n: getattr(batch, n).clone() for n in Batch.__dataclass_fields__})
     other.reward[1] += 1.0

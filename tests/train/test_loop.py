@@ -120,7 +120,7 @@ def test_rescore_hook_rounds_reload_weights(fake_out, tmp_path, make_round):
     def hook(step, critic_dir):
         assert (critic_dir / "critic.pt").is_file()
         calls.append(step)
-        make_round(fake_out, "uds", len(calls), seed=step)
+        make_round(fake_out, "uds", len(calls), seed=step, rounds_root=run / "rounds")
 
     run = tmp_path / "run"
     fit(fake_out, "uds", tiny(rescore_every=15), run, progress=False, rescore_hook=hook)
@@ -129,6 +129,7 @@ def test_rescore_hook_rounds_reload_weights(fake_out, tmp_path, make_round):
     assert [(e["step"], e["round"]) for e in events] == [(15, 1), (30, 2)]
     assert [r["round"] for r in train_rows(run)] == [0, 1, 1, 2]  # row of 30 precedes its round
     assert load_checkpoint(run / "checkpoint.pt")["round"] == 2
+    assert not (fake_out / "uds" / "rounds").exists()  # the run's rounds stay in the run
 
 
 def test_evaluation_is_called_and_written(fake_out, tmp_path, monkeypatch):

@@ -1,0 +1,37 @@
+"""The CUDS loop end to end: relabel build -> train fit with periodic rescoring by relabel."""
+
+from __future__ import annotations
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from relabel import api
+from relabel.rounds import read_rounds
+from tests.relabel.conftest import point_spec, write_point_minari
+from train.config import make_config
+from train.loop import fit, read_metrics, relabel_rescore_hook
+
+
+def test_cuds_loop_two_rounds_weights_change(tmp_path, monkeypatch):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari-root"))
+    src = write_point_minari(tmp_path / "src", "point-random-v0")
+    spec = point_spec(tmp_path, {"kind": "minari", "path": str(src)}, sharing=[
+        {"kind": "cuds", "percentile": 50, "tau_min": 0.01, "tau_max": 50.0}])
+    api.build_file(spec)
+    out, run = tmp_path / "out", tmp_path / "run"
+    cfg = make_config("cpu", steps=40, batch_per_task=16, actor_hidden=(16, 16),
+                      critic_hidden=(16, 16), n_sampled_actions=2, log_every=10, eval_every=0,
+                      eval_episodes=0, checkpoint_every=20, rescore_every=15)
+    fit(out, "cuds", cfg, run, progress=False, rescore_hook=relabel_rescore_hook(out, "cuds", run))
+    records = read_rounds(out, "cuds", run / "rounds")
+    assert [r["round"] for r in records] == [1, 2]
+    assert [r["steps"] for r in records] == [15, 15]
+    events = [r for r in read_metrics(run / "metrics.jsonl") if r.get("event") == "rescore"]
+    assert [e["round"] for e in events] == [1, 2]
+    for task in api.read_manifest(out)["tasks"]:
+        w1 = pq.read_table(run / "rounds" / "1" / f"{task}.parquet").column("weight").to_numpy()
+        w2 = pq.read_table(run / "rounds" / "2" / f"{task}.parquet").column("weight").to_numpy()
+        shared = pq.read_table(out / "cuds" / f"{task}.parquet", columns=["shared"]).column(0).to_numpy()
+        assert ((w1 >= 0) & (w1 <= 1)).all() and (w1[~shared] == 1).all()
+        assert not np.allclose(w1[shared], w2[shared])
+    assert not (out / "cuds" / "rounds").exists()  # the build itself is untouched
