@@ -109,6 +109,49 @@ def eval_run(
     typer.echo(f"average: {doc['average']:.3f} ({doc['episodes']} episodes per task)")
 
 
+@app.command()
+def compare(
+    spec: Annotated[Path, typer.Argument(help="A relabel spec (built if needed).")],
+    policies: Annotated[str, typer.Option(help="Comma-separated sharing policies.")] = "none,all,uds,cds,cuds",
+    seeds: Annotated[int, typer.Option(help="Seeds per policy (0 .. N-1).")] = 3,
+    config: Annotated[Path | None, typer.Option(help="YAML/JSON config keys (over the profile).")] = None,
+    profile: Annotated[Profile, typer.Option(help="Base settings.")] = Profile.cpu,
+    steps: Annotated[int | None, typer.Option(help="Gradient updates per run.")] = None,
+    precision: Annotated[Precision | None, typer.Option(help="fp32 or bf16 matmuls.")] = None,
+    device: Annotated[str | None, typer.Option(help="cpu or cuda[:N].")] = None,
+    run_dir: Annotated[Path | None, typer.Option(
+        help="Comparison folder (default runs/compare/<spec name>).")] = None,
+    ensemble: Annotated[int, typer.Option(
+        help="Train up to this many runs at once as one batched model (1: one by one).")] = 1,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.")] = False,
+) -> None:
+    """Every (policy, seed) run of a spec, resumable; then comparison.md/.csv/.json/.png."""
+    import shlex
+    import sys
+
+    from train.compare import compare as run_compare
+
+    names = [p.strip() for p in policies.split(",") if p.strip()]
+    bad = [p for p in names if p not in Policy.__members__]
+    if bad:
+        _fail(TrainError(f"--policies: unknown policy {bad[0]!r} (expected {', '.join(Policy)})"))
+    overrides = {"steps": steps, "device": device,
+                 "precision": precision.value if precision else None}
+    try:
+        cfg = make_config(profile.value, config, **overrides)
+        result = run_compare(spec, names, seeds, cfg, run_dir, not quiet, ensemble,
+                             command=shlex.join(["train", *sys.argv[1:]]))
+    except TrainError as err:
+        _fail(err)
+    for entry in result["policies"].values():
+        avg = entry["average"]
+        if avg["values"]:
+            typer.echo(f"{entry['name']:>12}: {100 * avg['mean']:.1f}% ± {100 * avg['ci95']:.1f} "
+                       f"(n={len(avg['values'])})")
+        else:
+            typer.echo(f"{entry['name']:>12}: no finished runs")
+
+
 def main() -> None:
     """Console entry point."""
     app()

@@ -428,13 +428,21 @@ class CQL:
     # -- inference -------------------------------------------------------------------------
 
     @torch.no_grad()
-    def act(self, obs: Tensor, task: Tensor, deterministic: bool = True) -> Tensor:
-        """Actions for obs (R, N, obs_dim), task (R, N) int64 -> (R, N, act_dim) float32."""
-        mean, log_std = self._policy(self._states(obs.float(), task))
+    def act(
+        self, obs: Tensor, task: Tensor, deterministic: bool = True, runs: slice = ALL
+    ) -> Tensor:
+        """Actions for obs (R, N, obs_dim), task (R, N) int64 -> (R, N, act_dim) float32.
+
+        ``runs`` selects the runs (R of them) that ``obs`` belongs to (default: all).
+        """
+        mean, log_std = self._policy(self._states(obs.float(), task), runs)
         if deterministic:
             return torch.tanh(mean)
         noise = torch.stack(
-            [torch.randn(mean.shape[1:], generator=g, device=self.device) for g in self.generators]
+            [
+                torch.randn(mean.shape[1:], generator=g, device=self.device)
+                for g in self.generators[runs]
+            ]
         )
         return squashed_sample(mean, log_std, noise)[0]
 
@@ -502,6 +510,46 @@ class CQL:
             "optimizer": {"state": optim_state, "param_groups": optim["param_groups"]},
             "generators": [self.generators[run].get_state()],
         }
+
+    def load_run_states(self, states: Sequence[dict]) -> None:
+        """Restore each run from an R=1 :meth:`state_dict` (e.g. one :meth:`run_state_dict`
+        per run); all runs must be at the same step."""
+        if len(states) != self.n_runs:
+            raise ValueError(f"need {self.n_runs} run states, got {len(states)}")
+        if any(s["n_runs"] != 1 for s in states):
+            raise ValueError("every run state must hold exactly one run")
+        steps = {int(s["steps_done"]) for s in states}
+        if len(steps) != 1:
+            raise ValueError(f"run states are at different steps: {sorted(steps)}")
+
+        def cat(dicts: Sequence[dict[str, Tensor]]) -> dict[str, Tensor]:
+            return {k: torch.cat([d[k] for d in dicts]) for k in dicts[0]}
+
+        optims = [s["optimizer"] for s in states]
+        keys = {tuple(sorted(o["state"])) for o in optims}
+        if len(keys) != 1:
+            raise ValueError("run states have different optimiser states")
+        optim_state = {}
+        for idx in optims[0]["state"]:
+            parts = [o["state"][idx] for o in optims]
+            optim_state[idx] = {
+                k: (v if k == "step" else torch.cat([p[k] for p in parts]))
+                for k, v in parts[0].items()
+            }
+        self.load_state_dict(
+            {
+                "n_runs": self.n_runs,
+                "seeds": [seed for s in states for seed in s["seeds"]],
+                "steps_done": steps.pop(),
+                "actor": cat([s["actor"] for s in states]),
+                "critic": cat([s["critic"] for s in states]),
+                "target": cat([s["target"] for s in states]),
+                "log_alpha": torch.cat([s["log_alpha"] for s in states]),
+                "log_alpha_prime": torch.cat([s["log_alpha_prime"] for s in states]),
+                "optimizer": {"state": optim_state, "param_groups": optims[0]["param_groups"]},
+                "generators": [g for s in states for g in s["generators"]],
+            }
+        )
 
     def critic_layers(self, run: int) -> Iterator[tuple[Tensor, Tensor]]:
         """(weight (2, in, out), bias (2, out)) of each critic layer of one run, on CPU fp32."""

@@ -148,24 +148,13 @@ class _Trainer:
         self.step, self.elapsed = int(state["step"]), float(state["elapsed"])
         self.success = state["success"]
         self.last_row = state["last_row"]
-        lines = self.metrics_path.read_text().splitlines() if self.metrics_path.exists() else []
-        kept = [line + "\n" for line in lines if line.strip() and json.loads(line)["step"] <= self.step]
-        self.metrics_path.write_text("".join(kept))
+        truncate_metrics(self.metrics_path, self.step)
 
     def checkpoint(self) -> None:
-        payload = {
-            "step": self.step,
-            "elapsed": self.elapsed,
-            "round": self.dataset.round,
-            "config": self.cfg.to_dict(),
-            "policy": self.dataset.policy,
-            "tasks": self.dataset.tasks,
-            "model": self.model.state_dict(),
-            "sampler": self.sampler.state(),
-            "success": self.success,
-            "last_row": self.last_row,
-        }
-        save_checkpoint(self.run_dir / "checkpoint.pt", payload)
+        save_run_checkpoint(
+            self.run_dir, self.cfg, self.dataset, self.step, self.elapsed,
+            self.model.state_dict(), self.sampler.state(), self.success, self.last_row,
+        )  # fmt: skip
 
     def run(self) -> FitResult:
         cfg = self.cfg
@@ -207,25 +196,16 @@ class _Trainer:
 
     def _finish(self) -> FitResult:
         self.checkpoint()
-        export_critic(
-            self.model, 0, self.run_dir / "critic", self.dataset.tasks, self.dataset.policy, self.step
-        )
-        from train.plots import plot_curves
-
-        plot_curves(read_metrics(self.metrics_path), self.run_dir / "curves.png")
+        finish_run(self.model, 0, self.run_dir, self.dataset, self.step)
         return FitResult(self.run_dir, self.step, self.last_row, self.success)
 
     def _log_train(self, sums: dict[str, torch.Tensor], count: int, seconds: float) -> None:
-        row: dict[str, Any] = {"step": self.step, "round": self.dataset.round}
-        row.update({k: float(v[0].item()) / count for k, v in sums.items()})
-        row["updates_per_s"] = count / max(seconds, 1e-9)
-        row["elapsed_s"] = self.elapsed
+        row = train_row(self.step, self.dataset.round, sums, count, seconds, self.elapsed)
         self.last_row = row
         self._append(row)
 
     def _append(self, row: dict[str, Any]) -> None:
-        with self.metrics_path.open("a") as fh:
-            fh.write(json.dumps(row) + "\n")
+        append_metrics(self.metrics_path, row)
 
     def _rescore(self) -> None:
         critic_dir = self.run_dir / "critic"
@@ -241,12 +221,7 @@ class _Trainer:
     def _evaluate(self) -> None:
         success = evaluate_model(self.model, self.dataset.manifest, self.cfg.eval_episodes)
         self.success = success
-        average = float(np.mean(list(success.values()))) if success else float("nan")
-        row = {"step": self.step, "success": average}
-        row.update({f"success/{task}": value for task, value in success.items()})
-        self._append(row)
-        eval_doc = {"step": self.step, "episodes": self.cfg.eval_episodes, "average": average}
-        _write_json(self.run_dir / "eval.json", {**eval_doc, "success": success})
+        record_evaluation(self.run_dir, self.step, self.cfg.eval_episodes, success)
 
     def _info(self) -> str:
         row = self.last_row
@@ -261,20 +236,110 @@ class _Trainer:
         return text
 
 
+# -- pieces of a run shared by :func:`fit` and ``train.ensemble.fit_many`` ---------------------
+
+
+def train_row(
+    step: int,
+    round_index: int,
+    sums: dict[str, torch.Tensor],
+    count: int,
+    seconds: float,
+    elapsed: float,
+    run: int = 0,
+) -> dict[str, Any]:
+    """The metrics.jsonl training row of run ``run``: metric sums (R,) averaged over ``count``."""
+    row: dict[str, Any] = {"step": step, "round": round_index}
+    row.update({k: float(v[run].item()) / count for k, v in sums.items()})
+    row["updates_per_s"] = count / max(seconds, 1e-9)
+    row["elapsed_s"] = elapsed
+    return row
+
+
+def append_metrics(path: Path, row: dict[str, Any]) -> None:
+    """Append one row to a metrics.jsonl file."""
+    with path.open("a") as fh:
+        fh.write(json.dumps(row) + "\n")
+
+
+def truncate_metrics(path: Path, step: int) -> None:
+    """Drop the rows after ``step`` (logged after the checkpoint a run resumes from)."""
+    lines = path.read_text().splitlines() if path.exists() else []
+    kept = [line + "\n" for line in lines if line.strip() and json.loads(line)["step"] <= step]
+    path.write_text("".join(kept))
+
+
+def record_evaluation(run_dir: Path, step: int, episodes: int, success: dict[str, float]) -> None:
+    """Append the evaluation row to metrics.jsonl and write eval.json."""
+    average = float(np.mean(list(success.values()))) if success else float("nan")
+    row = {"step": step, "success": average}
+    row.update({f"success/{task}": value for task, value in success.items()})
+    append_metrics(run_dir / "metrics.jsonl", row)
+    eval_doc = {"step": step, "episodes": episodes, "average": average}
+    _write_json(run_dir / "eval.json", {**eval_doc, "success": success})
+
+
+def save_run_checkpoint(
+    run_dir: Path,
+    cfg: TrainConfig,
+    dataset: Dataset,
+    step: int,
+    elapsed: float,
+    model_state: dict[str, Any],
+    sampler_state: torch.Tensor,
+    success: dict[str, float] | None,
+    last_row: dict[str, Any],
+) -> None:
+    """Write RUN_DIR/checkpoint.pt; ``model_state`` is an R=1 model's state dict."""
+    payload = {
+        "step": step,
+        "elapsed": elapsed,
+        "round": dataset.round,
+        "config": cfg.to_dict(),
+        "policy": dataset.policy,
+        "tasks": dataset.tasks,
+        "model": model_state,
+        "sampler": sampler_state,
+        "success": success,
+        "last_row": last_row,
+    }
+    save_checkpoint(run_dir / "checkpoint.pt", payload)
+
+
+def finish_run(model: CQL, run: int, run_dir: Path, dataset: Dataset, step: int) -> None:
+    """Export run ``run``'s critic to RUN_DIR/critic and plot RUN_DIR/curves.png."""
+    export_critic(model, run, run_dir / "critic", dataset.tasks, dataset.policy, step)
+    from train.plots import plot_curves
+
+    plot_curves(read_metrics(run_dir / "metrics.jsonl"), run_dir / "curves.png")
+
+
+def model_policy(model: CQL, run: int = 0) -> Callable[[np.ndarray, int], np.ndarray]:
+    """``policy_fn(obs (N, obs_dim), task_index) -> actions (N, act_dim)`` of one run."""
+    runs = slice(run, run + 1)
+
+    def policy_fn(obs: np.ndarray, task_index: int) -> np.ndarray:
+        obs_t = torch.as_tensor(obs, dtype=torch.float32, device=model.device).unsqueeze(0)
+        task = torch.full(obs_t.shape[:2], task_index, dtype=torch.long, device=model.device)
+        return model.act(obs_t, task, runs=runs)[0].cpu().numpy()
+
+    return policy_fn
+
+
+def evaluation_seed(manifest: dict[str, Any]) -> int:
+    """The episode seed of a build's evaluation protocol (0 when it names none)."""
+    return int((manifest.get("spec", {}).get("evaluation") or {}).get("seed", 0))
+
+
 def evaluate_model(
     model: CQL, manifest: dict[str, Any], episodes: int, progress: bool = False
 ) -> dict[str, float]:
     """Success rate per task of run 0 of ``model`` (deterministic actions)."""
     from train import evaluate as evaluation  # lazy: simulators are heavy imports
 
-    def policy_fn(obs: np.ndarray, task_index: int) -> np.ndarray:
-        obs_t = torch.as_tensor(obs, dtype=torch.float32, device=model.device).unsqueeze(0)
-        task = torch.full(obs_t.shape[:2], task_index, dtype=torch.long, device=model.device)
-        return model.act(obs_t, task)[0].cpu().numpy()
-
-    seed = int((manifest.get("spec", {}).get("evaluation") or {}).get("seed", 0))
+    seed = evaluation_seed(manifest)
     try:
-        return evaluation.evaluate(policy_fn, manifest, episodes, seed, progress)
+        return evaluation.evaluate(model_policy(model), manifest, episodes, seed, progress)
     except ValueError as err:
         raise TrainError(f"manifest.json: {err}") from None
 

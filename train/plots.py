@@ -66,3 +66,36 @@ def _plot_success(ax: Any, rows: list[dict[str, Any]]) -> None:
     ax.plot(steps, [r["success"] for r in evals], "k-o", lw=1.8, ms=3, label="average")
     ax.set_ylim(-0.02, 1.02)
     ax.legend(fontsize=7)
+
+
+def plot_comparison(result: dict[str, Any], path: str | Path) -> Path:
+    """Grouped bars: one group per task (and the average), one bar per policy, 95% CI whiskers."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    tasks = [*result["tasks"], "average"]
+    policies = list(result["policies"].values())
+    width = 0.8 / max(1, len(policies))
+    fig, ax = plt.subplots(figsize=(1.6 + 1.4 * len(tasks), 3.6))
+    x = np.arange(len(tasks))
+    for k, entry in enumerate(policies):
+        stats = [entry["tasks"][t] if t != "average" else entry["average"] for t in tasks]
+        means = [100 * s["mean"] if s["values"] else 0.0 for s in stats]
+        errs = [100 * s["ci95"] if s["values"] else 0.0 for s in stats]
+        ax.bar(x + (k - (len(policies) - 1) / 2) * width, means, width, yerr=errs, capsize=2,
+               label=f"{entry['name']} (n={len(entry['seeds'])})")
+    ax.set_xticks(x, tasks, rotation=15)
+    ax.set_ylabel("success rate (%)")
+    ax.set_ylim(0, 100)
+    ax.set_title(f"{result['spec']}: {result['steps']} updates, mean and 95% CI over seeds")
+    ax.legend(fontsize=7, ncol=min(5, len(policies)), loc="upper left")
+    fig.tight_layout()
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path

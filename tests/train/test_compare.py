@@ -1,0 +1,91 @@
+"""train compare on tiny generated PointMaze data: outputs, numbers, resume."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import yaml
+
+from relabel.sources.generate import ensure_dataset
+from train.compare import compare, mean_ci
+from train.config import make_config
+
+POLICIES = ["none", "uds", "cuds"]
+
+
+@pytest.fixture
+def tiny_spec(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    data = ensure_dataset("pointmaze", {"maze": "umaze", "transitions": 3000, "seed": 0,
+                                        "episode_steps": 500}, tmp_path / "cache", progress=False)
+    spec = {
+        "name": "tiny-umaze",
+        "source": {"kind": "minari", "path": str(data)},
+        "observation": ["observation"],
+        "tasks": [{"name": "top-left", "goal": [-1.0, 1.0]}, {"name": "bottom-left", "goal": [-1.0, -1.0]}],
+        "reward": {"kind": "goal_reached", "radius": 0.5},
+        "split": {"kind": "random_chunks", "n_chunks": 12, "seed": 0},
+        "sharing": [{"kind": "none"}, {"kind": "uds"}, {"kind": "cuds", "tau_min": 0.1}],
+        "output": {"dir": str(tmp_path / "build")},
+        "evaluation": {"kind": "maze", "env_id": "PointMaze_UMaze-v3", "max_episode_steps": 30},
+    }
+    path = tmp_path / "tiny.yaml"
+    path.write_text(yaml.safe_dump(spec))
+    return path
+
+
+def tiny_config(**changes):
+    base = dict(actor_hidden=(16, 16), critic_hidden=(16, 16), batch_per_task=8, n_sampled_actions=2,
+                steps=20, log_every=10, eval_every=0, eval_episodes=3, checkpoint_every=10,
+                rescore_every=10)
+    return make_config("cpu", **{**base, **changes})
+
+
+def test_compare_writes_all_outputs_matching_runs(tiny_spec, tmp_path):
+    root = tmp_path / "cmp"
+    result = compare(tiny_spec, POLICIES, 2, tiny_config(), root, progress=False, command="test")
+    for name in ("comparison.md", "comparison.csv", "comparison.json", "comparison.png"):
+        assert (root / name).stat().st_size > 0
+    doc = json.loads((root / "comparison.json").read_text())
+    assert list(doc["policies"]) == POLICIES
+    for policy in POLICIES:
+        evals = [json.loads((root / policy / f"seed{s}" / "eval.json").read_text()) for s in (0, 1)]
+        for task in doc["tasks"]:
+            values = [e["success"][task] for e in evals]
+            m, h = mean_ci(values)
+            assert doc["policies"][policy]["tasks"][task]["mean"] == pytest.approx(m)
+            assert doc["policies"][policy]["tasks"][task]["ci95"] == pytest.approx(h)
+        avg = [np.mean([e["success"][t] for t in doc["tasks"]]) for e in evals]
+        assert doc["policies"][policy]["average"]["mean"] == pytest.approx(np.mean(avg))
+    rows = list(csv.DictReader((root / "comparison.csv").open()))
+    assert len(rows) == len(POLICIES) * (len(doc["tasks"]) + 1)
+    md = (root / "comparison.md").read_text()
+    assert "UDS" in md and "No Sharing" in md and "CUDS" in md
+    assert doc["policies"]["none"]["shared_oracle_success"] is None
+    assert result["policies"]["cuds"]["seeds"] == [0, 1]
+    assert (root / "cuds" / "seed0" / "rounds" / "rounds.json").is_file()  # rescored in-run
+
+
+def test_resumed_compare_reruns_nothing(tiny_spec, tmp_path, monkeypatch):
+    root = tmp_path / "cmp"
+    compare(tiny_spec, ["none", "uds"], 2, tiny_config(), root, progress=False)
+    before = (root / "comparison.json").read_text()
+    import train.loop
+
+    def no_fit(*args, **kwargs):
+        raise AssertionError("a finished run was trained again")
+
+    monkeypatch.setattr(train.loop, "fit", no_fit)
+    compare(tiny_spec, ["none", "uds"], 2, tiny_config(), root, progress=False)
+    after = json.loads((root / "comparison.json").read_text())
+    assert after["policies"] == json.loads(before)["policies"]
+
+
+def test_mean_ci_uses_student_t():
+    m, h = mean_ci([0.2, 0.4, 0.6])
+    assert m == pytest.approx(0.4)
+    assert h == pytest.approx(4.303 * 0.2 / np.sqrt(3))
+    assert mean_ci([0.5]) == (0.5, 0.0)

@@ -1,0 +1,310 @@
+"""``train compare``: every (policy, seed) run of a spec, then the paper's tables and a plot.
+
+Layout under the comparison folder ``ROOT`` (default ``runs/compare/<spec name>``)::
+
+    ROOT/<policy>/seed<k>/      one run folder each (see train.loop)
+    ROOT/comparison.json        per policy: per task and average, mean and 95% CI over seeds
+    ROOT/comparison.csv         the same, one row per (policy, task)
+    ROOT/comparison.md          tables: success rates, and the Table 5-style oracle success of
+                                the data each policy shares
+    ROOT/comparison.png         grouped bars with 95% error bars
+
+A run is finished when its ``eval.json`` is at the configured number of steps; finished runs are
+never rerun, unfinished ones resume from their checkpoint, so a long grid can be stopped and
+continued. The confidence interval is Student's t over seeds (mean +- t_{0.975, n-1} s / sqrt(n)).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from train.config import TrainConfig, TrainError
+
+POLICY_NAMES = {
+    "none": "No Sharing",
+    "all": "Sharing All",
+    "uds": "UDS",
+    "cds": "CDS",
+    "cuds": "CUDS",
+}
+RESCORED = ("cds", "cuds")
+# Two-sided 95% critical values of Student's t for 1..30 degrees of freedom.
+_T95 = [12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179,
+        2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064,
+        2.060, 2.056, 2.052, 2.048, 2.045, 2.042]  # fmt: skip
+
+
+def t95(df: int) -> float:
+    return _T95[df - 1] if 1 <= df <= len(_T95) else 1.96
+
+
+@dataclass(frozen=True)
+class RunRef:
+    policy: str
+    seed: int
+    run_dir: Path
+
+
+def mean_ci(values: Sequence[float]) -> tuple[float, float]:
+    """Mean and half-width of the 95% interval (0 with a single value)."""
+    arr = np.asarray(values, dtype=float)
+    if len(arr) == 0:
+        return float("nan"), float("nan")
+    if len(arr) == 1:
+        return float(arr[0]), 0.0
+    return float(arr.mean()), float(t95(len(arr) - 1) * arr.std(ddof=1) / math.sqrt(len(arr)))
+
+
+def grid(root: Path, policies: Sequence[str], seeds: Sequence[int]) -> list[RunRef]:
+    return [RunRef(p, s, root / p / f"seed{s}") for p in policies for s in seeds]
+
+
+def is_finished(run: RunRef, steps: int) -> bool:
+    path = run.run_dir / "eval.json"
+    if not path.is_file():
+        return False
+    try:
+        return int(json.loads(path.read_text()).get("step", -1)) >= steps
+    except (json.JSONDecodeError, ValueError):
+        return False
+
+
+def ensure_build(spec_path: Path, policies: Sequence[str], progress: bool) -> Path:
+    """The spec's build folder, building it when missing, stale or lacking a policy."""
+    from relabel import api
+    from relabel.errors import RelabelError
+    from relabel.spec import load_spec
+
+    try:
+        spec = load_spec(spec_path)
+        out = Path(spec.output.dir)
+        missing = [p for p in policies if p not in [s.kind for s in spec.sharing]]
+        if missing:
+            raise TrainError(f"{spec_path}: sharing: policy {missing[0]!r} is not in the spec")
+        try:
+            manifest = api.read_manifest(out)
+            fresh = manifest["spec_hash"] == spec.content_hash() and all(
+                p in manifest["policies"] for p in policies)
+        except RelabelError:
+            fresh = False
+        if not fresh:
+            api.build(spec, spec_path=str(spec_path), progress=_row_progress() if progress else None)
+        return out
+    except RelabelError as exc:
+        raise TrainError(str(exc)) from None
+
+
+def _row_progress() -> Callable[[str, int], Callable[[int], None]] | None:
+    return None  # the build's own bars would interleave with the grid's; keep it quiet
+
+
+def run_grid(out: Path, runs: Sequence[RunRef], config: TrainConfig, progress: bool,
+             ensemble: int = 1, fit_many: Callable[..., Any] | None = None) -> None:
+    """Train every unfinished run: in ensembles of up to ``ensemble`` runs, or one by one."""
+    from train.loop import fit, relabel_rescore_hook
+
+    todo = [r for r in runs if not is_finished(r, config.steps)]
+    bar = _grid_bar(progress, len(runs), len(runs) - len(todo))
+    with bar or _Null():
+        if ensemble > 1 and fit_many is not None:
+            for start in range(0, len(todo), ensemble):
+                chunk = todo[start : start + ensemble]
+                _fit_chunk(out, chunk, config, fit_many, progress)
+                if bar:
+                    bar.advance(bar.task_ids[0], len(chunk))
+            return
+        for run in todo:
+            cfg = config.replace(seed=run.seed)
+            hook = None
+            if run.policy in RESCORED and cfg.rescore_every:
+                hook = relabel_rescore_hook(out, run.policy, run.run_dir)
+            elif cfg.rescore_every:
+                cfg = cfg.replace(rescore_every=0)
+            resume = (run.run_dir / "checkpoint.pt").exists()
+            fit(out, run.policy, cfg, run.run_dir, resume=resume, progress=progress, rescore_hook=hook)
+            if bar:
+                bar.advance(bar.task_ids[0], 1)
+
+
+def _fit_chunk(out: Path, chunk: Sequence[RunRef], config: TrainConfig,
+               fit_many: Callable[..., Any], progress: bool) -> None:
+    from train.ensemble import Job
+
+    jobs = [Job(r.policy, r.seed, r.run_dir) for r in chunk]
+    resume = any((r.run_dir / "checkpoint.pt").exists() for r in chunk)
+    fit_many(out, jobs, config, resume=resume, progress=progress, rescore=bool(config.rescore_every))
+
+
+class _Null:
+    def __enter__(self) -> None:
+        return None
+
+    def __exit__(self, *exc: object) -> None:
+        return None
+
+
+def _grid_bar(progress: bool, total: int, done: int):  # type: ignore[no-untyped-def]
+    if not progress:
+        return None
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    bar = Progress(TextColumn("grid"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
+    bar.add_task("grid", total=total, completed=done)
+    return bar
+
+
+def collect(out: Path, runs: Sequence[RunRef], steps: int) -> dict[str, Any]:
+    """Aggregate finished runs' ``eval.json`` into per-policy means and intervals."""
+    from relabel import api
+
+    manifest = api.read_manifest(out)
+    tasks = list(manifest["tasks"])
+    by_policy: dict[str, list[dict[str, Any]]] = {}
+    for run in runs:
+        if not is_finished(run, steps):
+            continue
+        doc = json.loads((run.run_dir / "eval.json").read_text())
+        by_policy.setdefault(run.policy, []).append({"seed": run.seed, **doc})
+    result: dict[str, Any] = {"spec": manifest["spec"]["name"], "tasks": tasks, "steps": steps,
+                              "policies": {}}
+    for policy in dict.fromkeys(r.policy for r in runs):
+        evals = by_policy.get(policy, [])
+        entry: dict[str, Any] = {"name": POLICY_NAMES.get(policy, policy), "seeds": [e["seed"] for e in evals],
+                                 "tasks": {}}
+        for task in tasks:
+            values = [float(e["success"][task]) for e in evals]
+            m, h = mean_ci(values)
+            entry["tasks"][task] = {"mean": m, "ci95": h, "values": values}
+        averages = [float(np.mean([e["success"][t] for t in tasks])) for e in evals]
+        m, h = mean_ci(averages)
+        entry["average"] = {"mean": m, "ci95": h, "values": averages}
+        entry["shared_oracle_success"] = _shared_success(manifest, policy, evals, runs)
+        result["policies"][policy] = entry
+    return result
+
+
+def _shared_success(manifest: dict[str, Any], policy: str, evals: list[dict[str, Any]],
+                    runs: Sequence[RunRef]) -> float | None:
+    """Mean over tasks of the true success rate of the data shared to each task (Table 5).
+
+    For cds/cuds, the weighted rate of the last rescoring round, averaged over seeds.
+    """
+    entry = manifest["policies"].get(policy)
+    if entry is None:
+        return None
+    base = [s["oracle_success_shared"] for s in entry["tasks"].values()]
+    if any(b is None for b in base):
+        return None
+    if policy not in RESCORED:
+        return float(np.mean(base))
+    seeds = {e["seed"] for e in evals}
+    weighted = []
+    for run in runs:
+        path = run.run_dir / "rounds" / "rounds.json"
+        if run.policy != policy or run.seed not in seeds or not path.is_file():
+            continue
+        rounds = json.loads(path.read_text())
+        if rounds:
+            vals = [t.get("oracle_success_weighted") for t in rounds[-1]["tasks"].values()]
+            if all(v is not None for v in vals):
+                weighted.append(float(np.mean(vals)))
+    return float(np.mean(weighted)) if weighted else float(np.mean(base))
+
+
+def write_outputs(root: Path, result: dict[str, Any], meta: dict[str, Any]) -> None:
+    """comparison.json / .csv / .md / .png, each written to a temp name then renamed."""
+    root.mkdir(parents=True, exist_ok=True)
+    doc = {**result, "meta": meta}
+    _atomic_text(root / "comparison.json", json.dumps(doc, indent=2) + "\n")
+    _atomic_text(root / "comparison.csv", _csv(result))
+    _atomic_text(root / "comparison.md", _markdown(result, meta))
+    from train.plots import plot_comparison
+
+    plot_comparison(result, root / "comparison.png")
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
+def _csv(result: dict[str, Any]) -> str:
+    import io
+
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["policy", "task", "mean", "ci95", "n_seeds", "values"])
+    for policy, entry in result["policies"].items():
+        for task, s in [*entry["tasks"].items(), ("average", entry["average"])]:
+            w.writerow([policy, task, _num(s["mean"]), _num(s["ci95"]), len(s["values"]),
+                        " ".join(f"{v:.4f}" for v in s["values"])])
+    return buf.getvalue()
+
+
+def _num(v: float) -> str:
+    return "" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.4f}"
+
+
+def _pct(s: dict[str, Any]) -> str:
+    if not s["values"]:
+        return "-"
+    return f"{100 * s['mean']:.1f} ± {100 * s['ci95']:.1f}"
+
+
+def _markdown(result: dict[str, Any], meta: dict[str, Any]) -> str:
+    tasks = result["tasks"]
+    lines = [f"# Comparison: {result['spec']}", "",
+             f"Success rate (%), mean ± 95% CI over seeds, at {result['steps']} updates.", "",
+             "| policy | seeds | " + " | ".join(tasks) + " | average |",
+             "|---|---|" + "---|" * (len(tasks) + 1)]
+    for entry in result["policies"].values():
+        cells = [_pct(entry["tasks"][t]) for t in tasks] + [_pct(entry["average"])]
+        lines.append(f"| {entry['name']} | {len(entry['seeds'])} | " + " | ".join(cells) + " |")
+    lines += ["", "True success rate of the data shared to each task (mean over tasks; CDS/CUDS: "
+              "weighted by the last round's weights):", "", "| policy | shared data truly successful |",
+              "|---|---|"]
+    for entry in result["policies"].values():
+        v = entry["shared_oracle_success"]
+        lines.append(f"| {entry['name']} | {'-' if v is None else f'{100 * v:.1f}%'} |")
+    lines += ["", "Command and budget:", "", "```", str(meta.get("command", "")), "```", "",
+              "```json", json.dumps(meta.get("config", {}), indent=1), "```", ""]
+    return "\n".join(lines)
+
+
+def compare(
+    spec_path: str | Path,
+    policies: Sequence[str],
+    seeds: int,
+    config: TrainConfig,
+    root: str | Path | None = None,
+    progress: bool = True,
+    ensemble: int = 1,
+    command: str = "",
+) -> dict[str, Any]:
+    """Build if needed, train the grid (resuming), and write the comparison files."""
+    spec_path = Path(spec_path)
+    out = ensure_build(spec_path, policies, progress)
+    from relabel import api
+
+    name = api.read_manifest(out)["spec"]["name"]
+    root = Path(root) if root is not None else Path("runs") / "compare" / name
+    runs = grid(root, policies, range(seeds))
+    fit_many = None
+    if ensemble > 1:
+        from train.ensemble import fit_many as _fit_many
+
+        fit_many = _fit_many
+    run_grid(out, runs, config, progress, ensemble, fit_many)
+    result = collect(out, runs, config.steps)
+    write_outputs(root, result, {"command": command, "config": config.to_dict(),
+                                 "build": str(out)})
+    return result
