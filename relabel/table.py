@@ -25,15 +25,21 @@ def vector_type(dim: int) -> pa.DataType:
     return pa.list_(pa.float32(), dim)
 
 
-def transitions_schema(obs_dim: int, act_dim: int, n_tasks: int | None = None) -> pa.Schema:
-    """Schema of the source transitions table; ``n_tasks`` adds the oracle column."""
-    fields = [
+def _step_fields(obs_dim: int, act_dim: int) -> list[pa.Field]:
+    """The columns every table shares: one transition and its end flags."""
+    return [
         pa.field("obs", vector_type(obs_dim)),
         pa.field("action", vector_type(act_dim)),
         pa.field("next_obs", vector_type(obs_dim)),
         pa.field("reward", pa.float32()),
         pa.field("terminal", pa.bool_()),
         pa.field("timeout", pa.bool_()),
+    ]
+
+
+def transitions_schema(obs_dim: int, act_dim: int, n_tasks: int | None = None) -> pa.Schema:
+    """Schema of the source transitions table; ``n_tasks`` adds the oracle column."""
+    fields = _step_fields(obs_dim, act_dim) + [
         pa.field("episode", pa.int64()),
         pa.field("step", pa.int32()),
         pa.field("task", pa.int16()),
@@ -45,22 +51,14 @@ def transitions_schema(obs_dim: int, act_dim: int, n_tasks: int | None = None) -
 
 def effective_schema(obs_dim: int, act_dim: int) -> pa.Schema:
     """Schema of one task's effective dataset as the writers write it (see docs/CONTRACTS.md)."""
-    return pa.schema(
-        [
-            pa.field("obs", vector_type(obs_dim)),
-            pa.field("action", vector_type(act_dim)),
-            pa.field("next_obs", vector_type(obs_dim)),
-            pa.field("reward", pa.float32()),
-            pa.field("terminal", pa.bool_()),
-            pa.field("timeout", pa.bool_()),
-            pa.field("weight", pa.float32()),
-            pa.field("shared", pa.bool_()),
-            pa.field("source_task", pa.int16()),
-            pa.field("episode", pa.int64()),
-            pa.field("step", pa.int32()),
-            pa.field("row", pa.int64()),
-        ]
-    )
+    return pa.schema(_step_fields(obs_dim, act_dim) + [
+        pa.field("weight", pa.float32()),
+        pa.field("shared", pa.bool_()),
+        pa.field("source_task", pa.int16()),
+        pa.field("episode", pa.int64()),
+        pa.field("step", pa.int32()),
+        pa.field("row", pa.int64()),
+    ])
 
 
 def vectors(values: np.ndarray) -> pa.FixedSizeListArray:

@@ -64,7 +64,9 @@ def mean_ci(values: Sequence[float]) -> tuple[float, float]:
 
 
 def grid(root: Path, policies: Sequence[str], seeds: Sequence[int]) -> list[RunRef]:
-    return [RunRef(p, s, root / p / f"seed{s}") for p in policies for s in seeds]
+    """Seed-major order: every policy gets seed 0 before any gets seed 1, so a grid stopped
+    part-way still compares every policy."""
+    return [RunRef(p, s, root / p / f"seed{s}") for s in seeds for p in policies]
 
 
 def is_finished(run: RunRef, steps: int) -> bool:
