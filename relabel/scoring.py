@@ -52,8 +52,9 @@ class Critic:
         import torch
 
         with torch.inference_mode():
-            o = torch.from_numpy(np.ascontiguousarray(obs, dtype=np.float32)).to(self.device)
-            a = torch.from_numpy(np.ascontiguousarray(actions, dtype=np.float32)).to(self.device)
+            # Arrow hands out read-only views; torch wants writable memory (copied only then).
+            o = torch.from_numpy(np.require(obs, np.float32, ["C", "W"])).to(self.device)
+            a = torch.from_numpy(np.require(actions, np.float32, ["C", "W"])).to(self.device)
             t = torch.full((len(obs),), task, dtype=torch.int64, device=self.device)
             q = self.module(o, a, t)
         return q.float().cpu().numpy().reshape(-1)
