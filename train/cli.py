@@ -123,6 +123,8 @@ def compare(
         help="Comparison folder (default runs/compare/<spec name>).")] = None,
     ensemble: Annotated[int, typer.Option(
         help="Train up to this many runs at once as one batched model (1: one by one).")] = 1,
+    report_only: Annotated[bool, typer.Option(
+        "--report-only", help="Write the comparison from finished runs; train nothing.")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.")] = False,
 ) -> None:
     """Every (policy, seed) run of a spec, resumable; then comparison.md/.csv/.json/.png."""
@@ -140,7 +142,8 @@ def compare(
     try:
         cfg = make_config(profile.value, config, **overrides)
         result = run_compare(spec, names, seeds, cfg, run_dir, not quiet, ensemble,
-                             command=shlex.join(["train", *sys.argv[1:]]))
+                             command=shlex.join(["train", *[a for a in sys.argv[1:] if a != "--report-only"]]),
+                             train=not report_only)
     except TrainError as err:
         _fail(err)
     for entry in result["policies"].values():

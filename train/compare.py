@@ -109,8 +109,13 @@ def _row_progress() -> Callable[[str, int], Callable[[int], None]] | None:
 
 
 def run_grid(out: Path, runs: Sequence[RunRef], config: TrainConfig, progress: bool,
-             ensemble: int = 1, fit_many: Callable[..., Any] | None = None) -> None:
-    """Train every unfinished run: in ensembles of up to ``ensemble`` runs, or one by one."""
+             ensemble: int = 1, fit_many: Callable[..., Any] | None = None,
+             on_done: Callable[[], None] | None = None) -> None:
+    """Train every unfinished run: in ensembles of up to ``ensemble`` runs, or one by one.
+
+    ``on_done()`` is called after each run (or ensemble) finishes, so the comparison files
+    are current even when a long grid is stopped part-way.
+    """
     from train.loop import fit, relabel_rescore_hook
 
     todo = [r for r in runs if not is_finished(r, config.steps)]
@@ -122,6 +127,8 @@ def run_grid(out: Path, runs: Sequence[RunRef], config: TrainConfig, progress: b
                 _fit_chunk(out, chunk, config, fit_many, progress)
                 if bar:
                     bar.advance(bar.task_ids[0], len(chunk))
+                if on_done:
+                    on_done()
             return
         for run in todo:
             cfg = config.replace(seed=run.seed)
@@ -134,6 +141,8 @@ def run_grid(out: Path, runs: Sequence[RunRef], config: TrainConfig, progress: b
             fit(out, run.policy, cfg, run.run_dir, resume=resume, progress=progress, rescore_hook=hook)
             if bar:
                 bar.advance(bar.task_ids[0], 1)
+            if on_done:
+                on_done()
 
 
 def _fit_chunk(out: Path, chunk: Sequence[RunRef], config: TrainConfig,
@@ -291,8 +300,13 @@ def compare(
     progress: bool = True,
     ensemble: int = 1,
     command: str = "",
+    train: bool = True,
 ) -> dict[str, Any]:
-    """Build if needed, train the grid (resuming), and write the comparison files."""
+    """Build if needed, train the grid (resuming), and write the comparison files.
+
+    The files are rewritten after every finished run; with ``train=False`` they are only
+    written from the runs finished so far.
+    """
     spec_path = Path(spec_path)
     out = ensure_build(spec_path, policies, progress)
     from relabel import api
@@ -305,8 +319,13 @@ def compare(
         from train.ensemble import fit_many as _fit_many
 
         fit_many = _fit_many
-    run_grid(out, runs, config, progress, ensemble, fit_many)
-    result = collect(out, runs, config.steps)
-    write_outputs(root, result, {"command": command, "config": config.to_dict(),
-                                 "build": str(out)})
-    return result
+    meta = {"command": command, "config": config.to_dict(), "build": str(out)}
+
+    def report() -> dict[str, Any]:
+        result = collect(out, runs, config.steps)
+        write_outputs(root, result, meta)
+        return result
+
+    if train:
+        run_grid(out, runs, config, progress, ensemble, fit_many, on_done=report)
+    return report()

@@ -224,6 +224,8 @@ def run_layers(h: Tensor, layers: Sequence[tuple[Tensor, Tensor]]) -> Tensor:
 
 def critic_values(layers: Sequence[tuple[Tensor, Tensor]], x: Tensor, actions: Tensor) -> Tensor:
     """Twin Q-values of S actions per row: x (R, B, dx), actions (R, B, S, da) -> (R, K, B, S)."""
+    if x.device.type == "cpu":
+        return _critic_values_per_member(layers, x, actions)
     runs, rows, per_row, _ = actions.shape
     w1, b1 = layers[0]
     k, dx = w1.shape[1], x.shape[-1]
@@ -238,6 +240,45 @@ def critic_values(layers: Sequence[tuple[Tensor, Tensor]], x: Tensor, actions: T
         return hidden.view(runs, k, rows, per_row)
     out = run_layers(F.relu(hidden, inplace=True).view(m, rows * per_row, -1), layers[1:])
     return out.view(runs, k, rows, per_row)
+
+
+def _critic_values_per_member(
+    layers: Sequence[tuple[Tensor, Tensor]], x: Tensor, actions: Tensor
+) -> Tensor:
+    """:func:`critic_values` with one chain of ``mm`` per member (faster on CPU).
+
+    Each member's activations stay separate tensors from the first layer on, so neither the
+    forward nor the backward pass stacks or splits the large (B * S, H) activations.
+    """
+    runs, rows, per_row, da = actions.shape
+    w1, b1 = layers[0]
+    k, dx = w1.shape[1], x.shape[-1]
+    outs = []
+    # In-place ops only on fresh matmul outputs, never on views (a view would make autograd
+    # copy the whole gradient in the backward pass).
+    for r in range(runs):
+        flat = actions[r].reshape(rows * per_row, da)
+        for j in range(k):
+            state_part = torch.addmm(b1[r, j], x[r], w1[r, j, :dx])  # (B, H)
+            action_part = torch.mm(flat, w1[r, j, dx:]).view(rows, per_row, -1)  # (B, S, H)
+            hidden = action_part + state_part.unsqueeze(1).to(action_part.dtype)
+            if len(layers) > 1:
+                hidden = F.relu_(hidden)
+            h = hidden.view(rows * per_row, -1)
+            for i, (w, b) in enumerate(layers[1:], start=2):
+                h = torch.mm(h, w[r, j]).add_(b[r, j].to(h.dtype))
+                h = F.relu_(h) if i < len(layers) else h
+            outs.append(h)
+    return torch.stack(outs).view(runs, k, rows, per_row)
+
+
+def cast_layers(
+    layers: Sequence[tuple[Tensor, Tensor]], dtype: torch.dtype | None
+) -> list[tuple[Tensor, Tensor]]:
+    """Layers cast to ``dtype`` once (differentiable), so matmuls do not cast them per call."""
+    if dtype is None:
+        return list(layers)
+    return [(w.to(dtype), b.to(dtype)) for w, b in layers]
 
 
 class CQL:
@@ -313,18 +354,34 @@ class CQL:
         onehot = F.one_hot(task, self.n_tasks).to(obs.dtype)
         return torch.cat([obs, onehot], dim=-1)
 
-    def _policy(self, x: Tensor, runs: slice = ALL) -> tuple[Tensor, Tensor]:
+    def _compute_dtype(self) -> torch.dtype | None:
+        """dtype of matmul operands (None: as stored, fp32)."""
+        return torch.bfloat16 if self.cfg.precision == "bf16" else None
+
+    def _policy(
+        self, x: Tensor, runs: slice = ALL, layers: Sequence[tuple[Tensor, Tensor]] | None = None
+    ) -> tuple[Tensor, Tensor]:
         """Mean and clamped log-std, (R, N, act_dim) each, in fp32."""
+        if layers is None:
+            layers = cast_layers(self.actor.layers(runs=runs), self._compute_dtype())
         with self._autocast():
-            out = self.actor(x, runs=runs)
+            out = run_layers(x, layers)
         mean, log_std = out.float().chunk(2, dim=-1)
         return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
 
     def _q(
-        self, net: StackedMLP, x: Tensor, actions: Tensor, detach: bool = False, runs: slice = ALL
+        self,
+        net: StackedMLP,
+        x: Tensor,
+        actions: Tensor,
+        detach: bool = False,
+        runs: slice = ALL,
+        layers: Sequence[tuple[Tensor, Tensor]] | None = None,
     ) -> Tensor:
+        if layers is None:
+            layers = cast_layers(net.layers(detach, runs), self._compute_dtype())
         with self._autocast():
-            q = critic_values(net.layers(detach, runs), x, actions)
+            q = critic_values(layers, x, actions)
         return q.float()
 
     def _noise(self, rows: int, runs: slice) -> tuple[Tensor, Tensor]:
@@ -350,11 +407,16 @@ class CQL:
         normals, uniform = self._noise(batch.obs.shape[1], runs)
         log_alpha, log_alpha_prime = self.log_alpha[runs], self.log_alpha_prime[runs]
         alpha = log_alpha.exp().detach()
+        # bf16: every weight is cast once per pass here, not in every matmul call.
+        dtype = self._compute_dtype()
+        actor = cast_layers(self.actor.layers(runs=runs), dtype)
+        critic = cast_layers(self.critic.layers(runs=runs), dtype)
+        frozen_critic = [(w.detach(), b.detach()) for w, b in critic]
 
-        mean, log_std = self._policy(x, runs)
+        mean, log_std = self._policy(x, runs, actor)
         a_pi, logp_pi = squashed_sample(mean, log_std, normals[:, 0, :, 0])
         with torch.no_grad():
-            mean_n, log_std_n = self._policy(xn, runs)
+            mean_n, log_std_n = self._policy(xn, runs, actor)
             a_next, logp_next = squashed_sample(mean_n, log_std_n, normals[:, 1, :, 0])
             q_next = self._q(self.target, xn, a_next.unsqueeze(2), runs=runs).amin(1).squeeze(-1)
             y = td_target(
@@ -376,7 +438,7 @@ class CQL:
             log_dens = torch.cat([log_uniform, logp_cur, logp_nxt], dim=-1)  # (R, B, 3n)
 
         actions = torch.cat([batch.action.unsqueeze(2), uniform, a_cur, a_nxt], dim=2)
-        q_all = self._q(self.critic, x, actions, runs=runs)  # (R, 2, B, 1 + 3n)
+        q_all = self._q(self.critic, x, actions, runs=runs, layers=critic)  # (R, 2, B, 1 + 3n)
         q_data = q_all[..., 0]
         gaps = cql_penalty(q_all[..., 1:], log_dens, q_data, batch.weight, cfg.cql_temperature)
         loss_q = q_loss(q_data, y, batch.weight)
@@ -385,7 +447,7 @@ class CQL:
             alpha_prime = log_alpha_prime.exp().clamp(0.0, ALPHA_PRIME_MAX).detach()
         loss_cql = conservative_loss(gaps, cfg.cql_alpha, alpha_prime, cfg.target_action_gap)
 
-        q_pi = self._q(self.critic, x, a_pi.unsqueeze(2), True, runs).amin(1).squeeze(-1)
+        q_pi = self._q(self.critic, x, a_pi.unsqueeze(2), True, runs, frozen_critic).amin(1).squeeze(-1)
         loss_pi = policy_loss(logp_pi, q_pi, alpha, batch.weight)
         loss_alpha = alpha_loss(log_alpha, logp_pi.detach(), self.target_entropy)
         total = loss_q + loss_cql + loss_pi + loss_alpha
