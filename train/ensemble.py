@@ -126,9 +126,7 @@ def fit_many(
         raise ConfigError("rescore_every: set, but rescoring is off (pass rescore=True)")
     factory = hook_factory or relabel_rescore_hook
     states = [_load_state(job, config, resume) for job in jobs]
-    steps = {
-        str(job.run_dir): 0 if s is None else int(s["step"]) for job, s in zip(jobs, states, strict=True)
-    }
+    steps = {str(job.run_dir): 0 if s is None else int(s["step"]) for job, s in zip(jobs, states, strict=True)}
     if len(set(steps.values())) > 1:
         listed = ", ".join(f"{d}: {s}" for d, s in steps.items())
         raise TrainError(
@@ -188,11 +186,7 @@ def _make_runs(
         # A run that rescores keeps its rounds in its own folder (as fit does with a hook).
         rounds_root = job.run_dir / "rounds" if rescores else None
         dataset = _run_dataset(base, rounds_root)
-        chosen = (
-            state["round"]
-            if state is not None
-            else latest_round(out_dir, job.policy, dataset.tasks, rounds_root)
-        )
+        chosen = state["round"] if state is not None else latest_round(out_dir, job.policy, dataset.tasks, rounds_root)
         if chosen:
             apply_round(dataset, chosen)
         sampler = _shared_sampler(base_sampler, dataset, job.seed, config)
@@ -220,9 +214,7 @@ def _run_dataset(base: Dataset, rounds_root: Path | None) -> Dataset:
     return replace(base, rows=rows, round=0, rounds_root=rounds_root)
 
 
-def _shared_sampler(
-    base: StratifiedSampler, dataset: Dataset, seed: int, cfg: TrainConfig
-) -> StratifiedSampler:
+def _shared_sampler(base: StratifiedSampler, dataset: Dataset, seed: int, cfg: TrainConfig) -> StratifiedSampler:
     """A sampler sharing ``base``'s row tensors, with its own generator and weights.
 
     Every field of a sampler but its generator and weights depends only on the rows and the
@@ -251,9 +243,7 @@ class _Ensemble:
                 run.metrics_path.unlink(missing_ok=True)  # left by a run killed before a checkpoint
 
     def _restore(self) -> None:
-        fresh = [
-            r.state["model"] if r.state else self.model.run_state_dict(i) for i, r in enumerate(self.runs)
-        ]
+        fresh = [r.state["model"] if r.state else self.model.run_state_dict(i) for i, r in enumerate(self.runs)]
         self.model.load_run_states(fresh)
         for run in self.runs:
             if run.state is None:
