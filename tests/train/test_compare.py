@@ -89,3 +89,15 @@ def test_mean_ci_uses_student_t():
     assert m == pytest.approx(0.4)
     assert h == pytest.approx(4.303 * 0.2 / np.sqrt(3))
     assert mean_ci([0.5]) == (0.5, 0.0)
+
+
+def test_compare_with_ensembles_matches_one_by_one(tiny_spec, tmp_path):
+    seq = compare(tiny_spec, POLICIES, 1, tiny_config(), tmp_path / "seq", progress=False)
+    ens = compare(tiny_spec, POLICIES, 1, tiny_config(), tmp_path / "ens", progress=False, ensemble=3)
+    for policy in POLICIES:
+        a = [json.loads(x) for x in (tmp_path / "seq" / policy / "seed0" / "metrics.jsonl").open()]
+        b = [json.loads(x) for x in (tmp_path / "ens" / policy / "seed0" / "metrics.jsonl").open()]
+        qa = [r["q_loss"] for r in a if "q_loss" in r]
+        qb = [r["q_loss"] for r in b if "q_loss" in r]
+        assert qa == pytest.approx(qb, rel=1e-4)
+    assert set(ens["policies"]) == set(seq["policies"])
