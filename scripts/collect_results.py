@@ -1,0 +1,43 @@
+"""Copy a comparison's small files (tables, plot, per-run config/eval/metrics) into results/.
+
+    python scripts/collect_results.py runs/compare/pointmaze-medium-3goals results/pointmaze-medium-3goals
+
+Checkpoints and critics stay behind; what is copied is enough to check every number in the
+tables. Prints the wall time of every finished run (from its metrics) and the total.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+from pathlib import Path
+
+
+def main() -> None:
+    src, dst = Path(sys.argv[1]), Path(sys.argv[2])
+    dst.mkdir(parents=True, exist_ok=True)
+    for name in ("comparison.md", "comparison.csv", "comparison.json", "comparison.png"):
+        if (src / name).exists():
+            shutil.copy2(src / name, dst / name)
+    total = 0.0
+    for run in sorted(src.glob("*/seed*")):
+        if not (run / "eval.json").exists():
+            continue
+        out = dst / "runs" / run.parent.name / run.name
+        out.mkdir(parents=True, exist_ok=True)
+        for name in ("config.json", "eval.json", "metrics.jsonl", "curves.png"):
+            if (run / name).exists():
+                shutil.copy2(run / name, out / name)
+        if (run / "rounds" / "rounds.json").exists():
+            shutil.copy2(run / "rounds" / "rounds.json", out / "rounds.json")
+        rows = [json.loads(x) for x in (run / "metrics.jsonl").open() if x.strip()]
+        seconds = max((r.get("elapsed_s", 0.0) for r in rows), default=0.0)
+        step = json.loads((run / "eval.json").read_text())["step"]
+        total += seconds
+        print(f"{run.parent.name}/{run.name}: step {step}, {seconds / 60:.1f} min wall (training and periodic evaluation)")
+    print(f"total {total / 3600:.2f} h")
+
+
+if __name__ == "__main__":
+    main()
