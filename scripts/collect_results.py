@@ -35,7 +35,8 @@ def main() -> None:
         seconds = max((r.get("elapsed_s", 0.0) for r in rows), default=0.0)
         step = json.loads((run / "eval.json").read_text())["step"]
         total += seconds
-        print(f"{run.parent.name}/{run.name}: step {step}, {seconds / 60:.1f} min wall (training and periodic evaluation)")
+        print(f"{run.parent.name}/{run.name}: step {step}, {seconds / 60:.1f} min wall "
+              "(training and periodic evaluation)")
     print(f"total {total / 3600:.2f} h")
 
 

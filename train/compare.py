@@ -110,7 +110,7 @@ def _row_progress() -> Callable[[str, int], Callable[[int], None]] | None:
 
 def run_grid(out: Path, runs: Sequence[RunRef], config: TrainConfig, progress: bool,
              ensemble: int = 1, fit_many: Callable[..., Any] | None = None,
-             on_done: Callable[[], None] | None = None) -> None:
+             on_done: Callable[[], object] | None = None) -> None:
     """Train every unfinished run: in ensembles of up to ``ensemble`` runs, or one by one.
 
     ``on_done()`` is called after each run (or ensemble) finishes, so the comparison files
@@ -162,7 +162,7 @@ class _Null:
         return None
 
 
-def _grid_bar(progress: bool, total: int, done: int):  # type: ignore[no-untyped-def]
+def _grid_bar(progress: bool, total: int, done: int) -> Any:
     if not progress:
         return None
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
