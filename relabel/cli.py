@@ -173,9 +173,10 @@ def _print_rounds(manifest: dict[str, Any]) -> None:
             t.add_column(col)
         for r in rounds:
             for name, s in r["tasks"].items():
-                t.add_row(str(r["round"]), name, _fmt(s.get("mean_weight")),
+                mass, tau = s.get("mean_weight"), s.get("tau")
+                t.add_row(str(r["round"]), name, "-" if mass is None else f"{mass:.3f}",
                           _fmt(s.get("oracle_success_weighted"), pct=True),
-                          _fmt(s.get("tau")), _sparkline(s.get("histogram", [])))
+                          "-" if tau is None else f"{tau:.2f}", _sparkline(s.get("histogram", [])))
         out.print(t)
 
 
