@@ -174,3 +174,22 @@ def test_rescore_errors(cuds_build, tmp_path):
     with pytest.raises(OutputError, match="not a critic artifact"):
         api.rescore(out, "cuds", tmp_path)
     assert load_critic(ok).meta["step"] == 7
+
+
+def test_inspect_shows_rounds_with_kept_mass(cuds_build, tmp_path):
+    from typer.testing import CliRunner
+
+    from relabel.cli import app
+
+    out, manifest = cuds_build
+    critic = save_critic(ConstantCritic(), tmp_path / "const", manifest["tasks"])
+    result = CliRunner().invoke(app, ["rescore", str(out), "--policy", "cuds", "--critic", str(critic), "-q"])
+    assert result.exit_code == 0, result.output
+    result = CliRunner().invoke(app, ["inspect", str(out)])
+    assert "cuds: rescoring rounds" in result.output
+    assert "0.500" in result.output  # sigmoid(0) on every shared row
+    runs = tmp_path / "run-rounds"
+    api.rescore(out, "cuds", critic, rounds_dir=runs)
+    assert (runs / "1" / "g0.parquet").exists() and (runs / "rounds.json").exists()
+    result = CliRunner().invoke(app, ["inspect", str(out), "--rounds", str(runs)])
+    assert result.exit_code == 0 and "cuds: rescoring rounds" in result.output
