@@ -16,3 +16,4 @@ rescore_every: 5000
 reward_scale: 1.0
 reward_bias: 0.0
 precision: fp32
+weight_own_prob: 0.0

@@ -73,8 +73,9 @@ class TrainConfig:
     """Transitions per task in one batch; the batch holds ``n_tasks * batch_per_task`` rows."""
     shared_fraction: float = 0.5
     """Fraction of a task's rows drawn from its shared rows (0 when the task has none)."""
-    weight_own_prob: float = 0.0
-    """Probability that an own row is weighted by its stored weight (AntMaze CUDS: 0.5)."""
+    weight_own_prob: float | None = None
+    """Probability that an own row is weighted by its stored weight (AntMaze CUDS: 0.5);
+    None takes the spec's ``weight_own_prob`` of the cds/cuds policy (0 for other policies)."""
     reward_scale: float = 1.0
     """Rewards seen by the trainer are ``reward_scale * r + reward_bias`` (after relabelling)."""
     reward_bias: float = 0.0
@@ -193,7 +194,7 @@ def _check_ranges(cfg: TrainConfig) -> None:
         if getattr(cfg, name) < 0:
             raise ConfigError(f"{name}: must be >= 0, got {getattr(cfg, name)}")
     for name in _UNIT:
-        if not 0.0 <= getattr(cfg, name) <= 1.0:
+        if getattr(cfg, name) is not None and not 0.0 <= getattr(cfg, name) <= 1.0:
             raise ConfigError(f"{name}: must be in [0, 1], got {getattr(cfg, name)}")
     for name in ("critic_lr", "actor_lr", "alpha_lr", "init_alpha", "cql_temperature"):
         if not getattr(cfg, name) > 0:

@@ -89,6 +89,16 @@ def read_manifest(out_dir: str | Path) -> dict[str, Any]:
     return manifest
 
 
+def own_weight_probability(configured: float | None, manifest: dict[str, Any], policy: str) -> float:
+    """The trainer's ``weight_own_prob``, or, when unset, the spec's for this policy (else 0)."""
+    if configured is not None:
+        return float(configured)
+    for entry in manifest.get("spec", {}).get("sharing", []):
+        if entry.get("kind") == policy:
+            return float(entry.get("weight_own_prob", 0.0) or 0.0)
+    return 0.0
+
+
 def round_dir(out_dir: str | Path, policy: str, round_index: int, root: Path | None = None) -> Path:
     """Folder of the weights of round ``round_index`` (>= 1) of a policy.
 

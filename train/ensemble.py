@@ -40,7 +40,7 @@ import torch
 from train.checkpoint import export_critic, load_checkpoint
 from train.config import ConfigError, TrainConfig, TrainError, save_config
 from train.cql import CQL, Batch
-from train.data import Dataset, StratifiedSampler, apply_round, latest_round, load_dataset
+from train.data import Dataset, StratifiedSampler, apply_round, latest_round, load_dataset, own_weight_probability
 from train.loop import (
     FitResult,
     RescoreHook,
@@ -200,7 +200,7 @@ def _sampler(dataset: Dataset, cfg: TrainConfig, seed: int) -> StratifiedSampler
         dataset,
         cfg.batch_per_task,
         cfg.shared_fraction,
-        cfg.weight_own_prob,
+        own_weight_probability(cfg.weight_own_prob, dataset.manifest, dataset.policy),
         cfg.reward_scale,
         cfg.reward_bias,
         seed=derive_seed(seed, 1),  # as fit seeds its sampler

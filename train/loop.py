@@ -37,7 +37,7 @@ from rich.progress import (
 from train.checkpoint import export_critic, load_checkpoint, save_checkpoint
 from train.config import ConfigError, TrainConfig, TrainError, save_config
 from train.cql import CQL, Batch
-from train.data import Dataset, StratifiedSampler, apply_round, latest_round, load_dataset
+from train.data import Dataset, StratifiedSampler, apply_round, latest_round, load_dataset, own_weight_probability
 
 RescoreHook = Callable[[int, Path], None]
 
@@ -131,7 +131,7 @@ class _Trainer:
             dataset,
             cfg.batch_per_task,
             cfg.shared_fraction,
-            cfg.weight_own_prob,
+            own_weight_probability(cfg.weight_own_prob, dataset.manifest, dataset.policy),
             cfg.reward_scale,
             cfg.reward_bias,
             seed=derive_seed(cfg.seed, 1),

@@ -162,3 +162,13 @@ def test_round_with_wrong_length_is_refused(fake_out):
         pq.write_table(pa.table({"weight": np.ones(3, np.float32)}), folder / f"{task}.parquet")
     with pytest.raises(DataError, match="3 weights for"):
         load_dataset(fake_out, "uds")
+
+
+def test_own_weight_probability_comes_from_the_spec_unless_configured():
+    from train.data import own_weight_probability
+
+    manifest = {"spec": {"sharing": [{"kind": "uds"}, {"kind": "cuds", "weight_own_prob": 0.5}]}}
+    assert own_weight_probability(None, manifest, "cuds") == 0.5
+    assert own_weight_probability(None, manifest, "uds") == 0.0
+    assert own_weight_probability(0.25, manifest, "cuds") == 0.25
+    assert own_weight_probability(None, {}, "cuds") == 0.0
