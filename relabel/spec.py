@@ -215,6 +215,9 @@ class MazeEvaluation(_Strict):
     max_episode_steps: int = Field(default=600, gt=0)
     episodes: int = Field(default=50, gt=0)
     seed: int = 0
+    min_start_distance: int = Field(default=2, ge=0)
+    """Start cells are drawn uniformly among free cells at least this many cells (maze path)
+    from the goal's cell."""
 
 
 class MetaWorldEvaluation(_Strict):
