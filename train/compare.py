@@ -79,8 +79,11 @@ def is_finished(run: RunRef, steps: int) -> bool:
         return False
 
 
-def ensure_build(spec_path: Path, policies: Sequence[str], progress: bool) -> Path:
-    """The spec's build folder, building it when missing, stale or lacking a policy."""
+def ensure_build(spec_path: Path, policies: Sequence[str], progress: bool, build: bool = True) -> Path:
+    """The spec's build folder, building it when missing, stale or lacking a policy.
+
+    With ``build=False`` the folder is only located (and must hold a complete build).
+    """
     from relabel import api
     from relabel.errors import RelabelError
     from relabel.spec import load_spec
@@ -97,7 +100,9 @@ def ensure_build(spec_path: Path, policies: Sequence[str], progress: bool) -> Pa
                 p in manifest["policies"] for p in policies)
         except RelabelError:
             fresh = False
-        if not fresh:
+        if not fresh and not build:
+            api.read_manifest(out)  # complete, even if built from an older spec version
+        elif not fresh:
             api.build(spec, spec_path=str(spec_path), progress=_row_progress() if progress else None)
         return out
     except RelabelError as exc:
@@ -308,7 +313,7 @@ def compare(
     written from the runs finished so far.
     """
     spec_path = Path(spec_path)
-    out = ensure_build(spec_path, policies, progress)
+    out = ensure_build(spec_path, policies, progress, build=train)
     from relabel import api
 
     name = api.read_manifest(out)["spec"]["name"]
