@@ -100,6 +100,10 @@ class TrainConfig:
     """Initial entropy temperature."""
     target_entropy: float | None = None
     """Entropy target; None means ``-act_dim``."""
+    target_clip: bool = False
+    """Clip TD targets to the returns the rewards allow, ``[min(0, r_min), max(0, r_max)] / (1 - discount)``
+    with ``r`` the trainer's rewards (after scale and bias) over the run's data. Keeps the CQL
+    penalty from dragging values below any attainable return."""
     backup_entropy: bool = False
     """Subtract ``alpha log pi(a'|x')`` in the TD target (off in the CQL/CORL defaults)."""
 

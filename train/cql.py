@@ -76,6 +76,13 @@ def td_target(
     return rewards + discount * (1.0 - terminals) * value
 
 
+def clip_targets(targets: Tensor, low: Tensor | None, high: Tensor | None) -> Tensor:
+    """Clamp (R, B) targets into per-run bounds ``low``/``high`` (R,); None leaves them as they are."""
+    if low is None or high is None:
+        return targets
+    return torch.maximum(torch.minimum(targets, high[:, None]), low[:, None])
+
+
 def q_loss(q_data: Tensor, targets: Tensor, weights: Tensor) -> Tensor:
     """Weighted TD loss ``mean_b w_b sum_k (Q_k - y_b)^2``.
 
@@ -338,10 +345,17 @@ class CQL:
         ]
         self.optimizer = torch.optim.Adam(groups, fused=True)
         self.generators = [torch.Generator(self.device).manual_seed(_noise_seed(s)) for s in self.seeds]
+        self.target_low: Tensor | None = None
+        self.target_high: Tensor | None = None
         self.steps_done = 0
         if run_chunk is None:
             run_chunk = n_runs if self.device.type == "cuda" else 1
         self.run_chunk = max(1, min(run_chunk, n_runs))
+
+    def set_target_bounds(self, low: Sequence[float], high: Sequence[float]) -> None:
+        """Per-run bounds of the TD targets (``config.target_clip``), e.g. from the data's rewards."""
+        self.target_low = torch.tensor(list(low), dtype=torch.float32, device=self.device)
+        self.target_high = torch.tensor(list(high), dtype=torch.float32, device=self.device)
 
     # -- helpers -------------------------------------------------------------------------------
 
@@ -428,6 +442,8 @@ class CQL:
                 cfg.discount,
                 cfg.backup_entropy,
             )
+            if self.target_low is not None and self.target_high is not None:
+                y = clip_targets(y, self.target_low[runs], self.target_high[runs])
             a_cur, logp_cur = squashed_sample(
                 mean.detach().unsqueeze(2), log_std.detach().unsqueeze(2), normals[:, 0, :, 1:]
             )

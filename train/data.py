@@ -277,6 +277,12 @@ class StratifiedSampler:
         self.k_shared = k_shared
         self.generator = torch.Generator(self.device).manual_seed(seed)
 
+    def return_bounds(self, discount: float) -> tuple[float, float]:
+        """Returns the rewards allow: ``[min(0, r_min), max(0, r_max)] / (1 - discount)``."""
+        low = min(0.0, float(self.rewards.min())) / (1.0 - discount)
+        high = max(0.0, float(self.rewards.max())) / (1.0 - discount)
+        return low, high
+
     def set_weights(self, dataset: Dataset) -> None:
         """Take the row weights of ``dataset`` (after :func:`apply_round`)."""
         weights = np.concatenate([r.weights for r in dataset.rows]).astype(np.float32)

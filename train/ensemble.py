@@ -234,6 +234,9 @@ class _Ensemble:
         first = runs[0].dataset
         seeds = [run.job.seed for run in runs]
         self.model = CQL(cfg, first.obs_dim, first.act_dim, len(first.tasks), len(runs), seeds)
+        if cfg.target_clip:
+            bounds = [run.sampler.return_bounds(cfg.discount) for run in runs]
+            self.model.set_target_bounds([b[0] for b in bounds], [b[1] for b in bounds])
         self.step = 0
         self.evaluator: Any = None
         if any(run.state is not None for run in runs):

@@ -137,6 +137,9 @@ class _Trainer:
             seed=derive_seed(cfg.seed, 1),
             device=cfg.device,
         )
+        if cfg.target_clip:
+            low, high = self.sampler.return_bounds(cfg.discount)
+            self.model.set_target_bounds([low], [high])
         self.step, self.elapsed = 0, 0.0
         self.last_row: dict[str, float] = {}
         self.success: dict[str, float] | None = None

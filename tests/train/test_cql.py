@@ -300,3 +300,12 @@ def test_bf16_tracks_fp32(gen):
         last32 = torch.stack([t[key] for t in trace32[-50:]]).mean()
         last16 = torch.stack([t[key] for t in trace16[-50:]]).mean()
         assert abs(last16 - last32).item() < BF16_TOLERANCE * (1 + abs(last32).item()), key
+
+
+def test_clip_targets_bounds_each_run():
+    from train.cql import clip_targets
+
+    y = torch.tensor([[-5.0, 0.5, 200.0], [-1.0, 3.0, 7.0]])
+    out = clip_targets(y, torch.tensor([0.0, -2.0]), torch.tensor([100.0, 5.0]))
+    assert torch.equal(out, torch.tensor([[0.0, 0.5, 100.0], [-1.0, 3.0, 5.0]]))
+    assert clip_targets(y, None, None) is y

@@ -215,3 +215,16 @@ def test_cli_fit_and_clean_errors(fake_out, tmp_path):
     assert "Traceback" not in result.output
     result = runner.invoke(app, ["eval", str(tmp_path / "none")])
     assert result.exit_code == 2 and "run.json: not found" in result.output
+
+
+def test_target_clip_keeps_targets_in_the_attainable_range(fake_out, tmp_path):
+    run = tmp_path / "run"
+    fit(fake_out, "uds", tiny(target_clip=True, steps=60), run, progress=False)
+    import pyarrow.parquet as pq
+
+    rewards = np.concatenate([pq.read_table(p, columns=["reward"]).column(0).to_numpy()
+                              for p in (fake_out / "uds").glob("*.parquet")])
+    low = min(0.0, rewards.min()) / (1 - 0.99)
+    high = max(0.0, rewards.max()) / (1 - 0.99)
+    for row in train_rows(run):
+        assert low - 1e-4 <= row["q_target_mean"] <= high + 1e-4
