@@ -149,8 +149,8 @@ def compare(
     for entry in result["policies"].values():
         avg = entry["average"]
         if avg["values"]:
-            typer.echo(f"{entry['name']:>12}: {100 * avg['mean']:.1f}% ± {100 * avg['ci95']:.1f} "
-                       f"(n={len(avg['values'])})")
+            ci = "" if avg["ci95"] is None else f" ± {100 * avg['ci95']:.1f}"
+            typer.echo(f"{entry['name']:>12}: {100 * avg['mean']:.1f}%{ci} (n={len(avg['values'])})")
         else:
             typer.echo(f"{entry['name']:>12}: no finished runs")
 

@@ -54,12 +54,12 @@ class RunRef:
 
 
 def mean_ci(values: Sequence[float]) -> tuple[float, float]:
-    """Mean and half-width of the 95% interval (0 with a single value)."""
+    """Mean and half-width of the 95% interval (NaN with fewer than two values: no interval)."""
     arr = np.asarray(values, dtype=float)
     if len(arr) == 0:
         return float("nan"), float("nan")
     if len(arr) == 1:
-        return float(arr[0]), 0.0
+        return float(arr[0]), float("nan")
     return float(arr.mean()), float(t95(len(arr) - 1) * arr.std(ddof=1) / math.sqrt(len(arr)))
 
 
@@ -197,14 +197,19 @@ def collect(out: Path, runs: Sequence[RunRef], steps: int) -> dict[str, Any]:
                                  "tasks": {}}
         for task in tasks:
             values = [float(e["success"][task]) for e in evals]
-            m, h = mean_ci(values)
-            entry["tasks"][task] = {"mean": m, "ci95": h, "values": values}
+            entry["tasks"][task] = _stat(values)
         averages = [float(np.mean([e["success"][t] for t in tasks])) for e in evals]
-        m, h = mean_ci(averages)
-        entry["average"] = {"mean": m, "ci95": h, "values": averages}
+        entry["average"] = _stat(averages)
         entry["shared_oracle_success"] = _shared_success(manifest, policy, evals, runs)
         result["policies"][policy] = entry
     return result
+
+
+def _stat(values: list[float]) -> dict[str, Any]:
+    """Mean and 95% half-width as JSON-safe numbers (None where undefined)."""
+    m, h = mean_ci(values)
+    return {"mean": None if math.isnan(m) else m, "ci95": None if math.isnan(h) else h,
+            "values": values}
 
 
 def _shared_success(manifest: dict[str, Any], policy: str, evals: list[dict[str, Any]],
@@ -273,6 +278,8 @@ def _num(v: float) -> str:
 def _pct(s: dict[str, Any]) -> str:
     if not s["values"]:
         return "-"
+    if s["ci95"] is None:
+        return f"{100 * s['mean']:.1f}"  # one seed: no interval
     return f"{100 * s['mean']:.1f} ± {100 * s['ci95']:.1f}"
 
 

@@ -84,7 +84,7 @@ def plot_comparison(result: dict[str, Any], path: str | Path) -> Path:
     for k, entry in enumerate(policies):
         stats = [entry["tasks"][t] if t != "average" else entry["average"] for t in tasks]
         means = [100 * s["mean"] if s["values"] else 0.0 for s in stats]
-        errs = [100 * s["ci95"] if s["values"] else 0.0 for s in stats]
+        errs = [100 * s["ci95"] if s["values"] and s["ci95"] is not None else 0.0 for s in stats]
         ax.bar(x + (k - (len(policies) - 1) / 2) * width, means, width, yerr=errs, capsize=2,
                label=f"{entry['name']} (n={len(entry['seeds'])})")
     ax.set_xticks(x, tasks, rotation=15)

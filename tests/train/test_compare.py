@@ -57,7 +57,7 @@ def test_compare_writes_all_outputs_matching_runs(tiny_spec, tmp_path):
             values = [e["success"][task] for e in evals]
             m, h = mean_ci(values)
             assert doc["policies"][policy]["tasks"][task]["mean"] == pytest.approx(m)
-            assert doc["policies"][policy]["tasks"][task]["ci95"] == pytest.approx(h)
+            assert doc["policies"][policy]["tasks"][task]["ci95"] == pytest.approx(h)  # 2 seeds
         avg = [np.mean([e["success"][t] for t in doc["tasks"]]) for e in evals]
         assert doc["policies"][policy]["average"]["mean"] == pytest.approx(np.mean(avg))
     rows = list(csv.DictReader((root / "comparison.csv").open()))
@@ -88,7 +88,8 @@ def test_mean_ci_uses_student_t():
     m, h = mean_ci([0.2, 0.4, 0.6])
     assert m == pytest.approx(0.4)
     assert h == pytest.approx(4.303 * 0.2 / np.sqrt(3))
-    assert mean_ci([0.5]) == (0.5, 0.0)
+    m, h = mean_ci([0.5])
+    assert m == 0.5 and np.isnan(h)
 
 
 def test_compare_with_ensembles_matches_one_by_one(tiny_spec, tmp_path):
