@@ -27,7 +27,6 @@ behind to the common step first, e.g. ``fit_many`` over those runs with ``steps`
 from __future__ import annotations
 
 import copy
-import time
 from collections.abc import Callable, Sequence
 from contextlib import nullcontext
 from dataclasses import dataclass, replace
@@ -54,6 +53,7 @@ from train.loop import (
     model_policy,
     record_evaluation,
     relabel_rescore_hook,
+    run_updates,
     save_run_checkpoint,
     train_row,
     truncate_metrics,
@@ -264,33 +264,12 @@ class _Ensemble:
             )  # fmt: skip
 
     def run(self) -> list[FitResult]:
-        cfg = self.cfg
         for run in self.runs:
             run.metrics_path.touch()
         bar = _progress_bar(self.progress)
-        sums: dict[str, torch.Tensor] = {}
-        count, tick = 0, time.perf_counter()
         try:
             with bar if bar is not None else nullcontext():
-                task = bar.add_task("train", total=cfg.steps, completed=self.step, info="") if bar else None
-                try:
-                    while self.step < cfg.steps:
-                        batch = Batch.stack([run.sampler.sample() for run in self.runs])
-                        metrics = self.model.update(batch)
-                        self.step += 1
-                        count += 1
-                        for key, value in metrics.items():
-                            sums[key] = sums[key] + value if key in sums else value.clone()
-                        if self.step % cfg.log_every == 0 or self.step == cfg.steps:
-                            now = time.perf_counter()
-                            self._log_train(sums, count, now - tick)
-                            sums, count, tick = {}, 0, now
-                        self._periodic()
-                        if bar is not None and task is not None:
-                            bar.update(task, advance=1, info=self._info())
-                except KeyboardInterrupt:
-                    self.checkpoint()
-                    raise
+                run_updates(self, lambda: Batch.stack([run.sampler.sample() for run in self.runs]), bar)
             return self._finish()
         finally:
             if self.evaluator is not None:

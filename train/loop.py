@@ -58,6 +58,36 @@ class FitResult:
     success: dict[str, float] | None  # last evaluation, task -> success rate
 
 
+def run_updates(trainer: Any, sample: Callable[[], Batch], bar: Progress | None) -> None:
+    """The update loop ``fit`` and ``fit_many`` share, up to ``trainer.cfg.steps``.
+
+    Per update: sample, update, accumulate metrics; every ``log_every`` updates
+    ``trainer._log_train(sums, count, seconds)``; then ``trainer._periodic()`` (rescore,
+    evaluate, checkpoint). Ctrl-C checkpoints before it propagates.
+    """
+    cfg = trainer.cfg
+    task = bar.add_task("train", total=cfg.steps, completed=trainer.step, info="") if bar else None
+    sums: dict[str, torch.Tensor] = {}
+    count, tick = 0, time.perf_counter()
+    try:
+        while trainer.step < cfg.steps:
+            metrics = trainer.model.update(sample())
+            trainer.step += 1
+            count += 1
+            for key, value in metrics.items():
+                sums[key] = sums[key] + value if key in sums else value.clone()
+            if trainer.step % cfg.log_every == 0 or trainer.step == cfg.steps:
+                now = time.perf_counter()
+                trainer._log_train(sums, count, now - tick)
+                sums, count, tick = {}, 0, now
+            trainer._periodic()
+            if bar is not None and task is not None:
+                bar.update(task, advance=1, info=trainer._info())
+    except KeyboardInterrupt:
+        trainer.checkpoint()
+        raise
+
+
 def derive_seed(seed: int, stream: int) -> int:
     """Independent seed for one random stream of a run (sampler, evaluation, ...)."""
     return int(np.random.SeedSequence([seed, stream]).generate_state(1, np.uint64)[0] >> 1)
@@ -160,31 +190,10 @@ class _Trainer:
         )  # fmt: skip
 
     def run(self) -> FitResult:
-        cfg = self.cfg
         self.metrics_path.touch()
         bar = _progress_bar(self.progress)
-        sums: dict[str, torch.Tensor] = {}
-        count, tick = 0, time.perf_counter()
         with bar if bar is not None else nullcontext():
-            task = bar.add_task("train", total=cfg.steps, completed=self.step, info="") if bar else None
-            try:
-                while self.step < cfg.steps:
-                    metrics = self.model.update(Batch.stack([self.sampler.sample()]))
-                    self.step += 1
-                    count += 1
-                    for key, value in metrics.items():
-                        sums[key] = sums[key] + value if key in sums else value.clone()
-                    if self.step % cfg.log_every == 0 or self.step == cfg.steps:
-                        now = time.perf_counter()
-                        self.elapsed += now - tick
-                        self._log_train(sums, count, now - tick)
-                        sums, count, tick = {}, 0, now
-                    self._periodic()
-                    if bar is not None and task is not None:
-                        bar.update(task, advance=1, info=self._info())
-            except KeyboardInterrupt:
-                self.checkpoint()
-                raise
+            run_updates(self, lambda: Batch.stack([self.sampler.sample()]), bar)
         return self._finish()
 
     def _periodic(self) -> None:
@@ -203,6 +212,7 @@ class _Trainer:
         return FitResult(self.run_dir, self.step, self.last_row, self.success)
 
     def _log_train(self, sums: dict[str, torch.Tensor], count: int, seconds: float) -> None:
+        self.elapsed += seconds
         row = train_row(self.step, self.dataset.round, sums, count, seconds, self.elapsed)
         self.last_row = row
         self._append(row)
