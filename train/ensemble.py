@@ -39,7 +39,7 @@ import torch
 from train.checkpoint import export_critic, load_checkpoint
 from train.config import ConfigError, TrainConfig, TrainError, save_config
 from train.cql import CQL, Batch
-from train.data import Dataset, StratifiedSampler, apply_round, latest_round, load_dataset, own_weight_probability
+from train.data import Dataset, StratifiedSampler, apply_round, latest_round, load_dataset
 from train.loop import (
     FitResult,
     RescoreHook,
@@ -50,6 +50,7 @@ from train.loop import (
     derive_seed,
     evaluation_seed,
     finish_run,
+    make_sampler,
     model_policy,
     record_evaluation,
     relabel_rescore_hook,
@@ -196,16 +197,7 @@ def _make_runs(
 
 
 def _sampler(dataset: Dataset, cfg: TrainConfig, seed: int) -> StratifiedSampler:
-    return StratifiedSampler(
-        dataset,
-        cfg.batch_per_task,
-        cfg.shared_fraction,
-        own_weight_probability(cfg.weight_own_prob, dataset.manifest, dataset.policy),
-        cfg.reward_scale,
-        cfg.reward_bias,
-        seed=derive_seed(seed, 1),  # as fit seeds its sampler
-        device=cfg.device,
-    )
+    return make_sampler(dataset, cfg, seed)  # seeded exactly as fit seeds its sampler
 
 
 def _run_dataset(base: Dataset, rounds_root: Path | None) -> Dataset:

@@ -88,6 +88,20 @@ def run_updates(trainer: Any, sample: Callable[[], Batch], bar: Progress | None)
         raise
 
 
+def make_sampler(dataset: Dataset, cfg: TrainConfig, seed: int) -> StratifiedSampler:
+    """The stratified sampler of a run with seed ``seed`` (stream 1 of the run's seed)."""
+    return StratifiedSampler(
+        dataset,
+        cfg.batch_per_task,
+        cfg.shared_fraction,
+        own_weight_probability(cfg.weight_own_prob, dataset.manifest, dataset.policy),
+        cfg.reward_scale,
+        cfg.reward_bias,
+        seed=derive_seed(seed, 1),
+        device=cfg.device,
+    )
+
+
 def derive_seed(seed: int, stream: int) -> int:
     """Independent seed for one random stream of a run (sampler, evaluation, ...)."""
     return int(np.random.SeedSequence([seed, stream]).generate_state(1, np.uint64)[0] >> 1)
@@ -157,16 +171,7 @@ class _Trainer:
         self.cfg, self.dataset, self.run_dir = cfg, dataset, run_dir
         self.progress, self.rescore_hook = progress, rescore_hook
         self.model = CQL(cfg, dataset.obs_dim, dataset.act_dim, len(dataset.tasks), 1, [cfg.seed])
-        self.sampler = StratifiedSampler(
-            dataset,
-            cfg.batch_per_task,
-            cfg.shared_fraction,
-            own_weight_probability(cfg.weight_own_prob, dataset.manifest, dataset.policy),
-            cfg.reward_scale,
-            cfg.reward_bias,
-            seed=derive_seed(cfg.seed, 1),
-            device=cfg.device,
-        )
+        self.sampler = make_sampler(dataset, cfg, cfg.seed)
         if cfg.target_clip:
             low, high = self.sampler.return_bounds(cfg.discount)
             self.model.set_target_bounds([low], [high])
