@@ -53,7 +53,7 @@ def fit(
     device: Annotated[str | None, typer.Option(help="cpu or cuda[:N].")] = None,
     precision: Annotated[Precision | None, typer.Option(help="fp32 or bf16 matmuls.")] = None,
     run_dir: Annotated[
-        Path | None, typer.Option(help="Run folder (default runs/<out>/<policy>/seed<S>).")
+        Path | None, typer.Option(help="Run folder (default runs/train/<out>/<policy>/seed<S>).")
     ] = None,
     resume: Annotated[bool, typer.Option(help="Continue from the run's checkpoint.")] = False,
     rescore_every: Annotated[
@@ -74,7 +74,7 @@ def fit(
     }
     try:
         cfg = make_config(profile.value, config, **overrides)
-        folder = run_dir or Path("runs") / out.name / policy.value / f"seed{cfg.seed}"
+        folder = run_dir or Path("runs") / "train" / out.name / policy.value / f"seed{cfg.seed}"
         saved = folder / "config.json"
         if resume and config is None and saved.is_file():
             cfg = make_config(profile.value, saved, **overrides)
