@@ -103,14 +103,11 @@ def ensure_build(spec_path: Path, policies: Sequence[str], progress: bool, build
         if not fresh and not build:
             api.read_manifest(out)  # complete, even if built from an older spec version
         elif not fresh:
-            api.build(spec, spec_path=str(spec_path), progress=_row_progress() if progress else None)
+            # The build runs quietly: its bars would interleave with the grid's.
+            api.build(spec, spec_path=str(spec_path))
         return out
     except RelabelError as exc:
         raise TrainError(str(exc)) from None
-
-
-def _row_progress() -> Callable[[str, int], Callable[[int], None]] | None:
-    return None  # the build's own bars would interleave with the grid's; keep it quiet
 
 
 def run_grid(out: Path, runs: Sequence[RunRef], config: TrainConfig, progress: bool,
