@@ -19,6 +19,7 @@ from relabel import __version__
 from relabel.errors import OutputError, SourceError
 from relabel.policies import Context, TaskPlan, plan_task
 from relabel.rewards import Labels, label_rewards, minimum_rewards
+from relabel.rounds import RESCORED
 from relabel.sources import load_sources
 from relabel.sources.base import SourceData
 from relabel.spec import ORACLE_POLICIES, Spec, load_spec
@@ -29,7 +30,6 @@ from relabel.writers.minari import MinariWriter, minari_id
 from relabel.writers.parquet import ParquetWriter
 
 MANIFEST = "manifest.json"
-RESCORED = ("cds", "cuds")
 BATCH_ROWS = 262144  # rows per write: large enough for pyarrow's writer, small enough to bound memory
 
 Progress = Callable[[int], None]  # advance by n rows

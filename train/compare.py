@@ -20,6 +20,7 @@ import csv
 import json
 import math
 from collections.abc import Callable, Sequence
+from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -27,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from train.config import TrainConfig, TrainError
+from train.ensemble import RESCORED_KINDS, Job, fit_many
 
 POLICY_NAMES = {
     "none": "No Sharing",
@@ -35,7 +37,6 @@ POLICY_NAMES = {
     "cds": "CDS",
     "cuds": "CUDS",
 }
-RESCORED = ("cds", "cuds")
 # Two-sided 95% critical values of Student's t for 1..30 degrees of freedom.
 _T95 = [12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179,
         2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064,
@@ -79,7 +80,7 @@ def is_finished(run: RunRef, steps: int) -> bool:
         return False
 
 
-def ensure_build(spec_path: Path, policies: Sequence[str], progress: bool, build: bool = True) -> Path:
+def ensure_build(spec_path: Path, policies: Sequence[str], build: bool = True) -> Path:
     """The spec's build folder, building it when missing, stale or lacking a policy.
 
     With ``build=False`` the folder is only located (and must hold a complete build).
@@ -122,7 +123,7 @@ def run_grid(out: Path, runs: Sequence[RunRef], config: TrainConfig, progress: b
 
     todo = [r for r in runs if not is_finished(r, config.steps)]
     bar = _grid_bar(progress, len(runs), len(runs) - len(todo))
-    with bar or _Null():
+    with bar if bar is not None else nullcontext():
         if ensemble > 1 and fit_many is not None:
             for start in range(0, len(todo), ensemble):
                 chunk = todo[start : start + ensemble]
@@ -135,7 +136,7 @@ def run_grid(out: Path, runs: Sequence[RunRef], config: TrainConfig, progress: b
         for run in todo:
             cfg = config.replace(seed=run.seed)
             hook = None
-            if run.policy in RESCORED and cfg.rescore_every:
+            if run.policy in RESCORED_KINDS and cfg.rescore_every:
                 hook = relabel_rescore_hook(out, run.policy, run.run_dir)
             elif cfg.rescore_every:
                 cfg = cfg.replace(rescore_every=0)
@@ -149,19 +150,9 @@ def run_grid(out: Path, runs: Sequence[RunRef], config: TrainConfig, progress: b
 
 def _fit_chunk(out: Path, chunk: Sequence[RunRef], config: TrainConfig,
                fit_many: Callable[..., Any], progress: bool) -> None:
-    from train.ensemble import Job
-
     jobs = [Job(r.policy, r.seed, r.run_dir) for r in chunk]
     resume = any((r.run_dir / "checkpoint.pt").exists() for r in chunk)
     fit_many(out, jobs, config, resume=resume, progress=progress, rescore=bool(config.rescore_every))
-
-
-class _Null:
-    def __enter__(self) -> None:
-        return None
-
-    def __exit__(self, *exc: object) -> None:
-        return None
 
 
 def _grid_bar(progress: bool, total: int, done: int) -> Any:
@@ -221,7 +212,7 @@ def _shared_success(manifest: dict[str, Any], policy: str, evals: list[dict[str,
     base = [s["oracle_success_shared"] for s in entry["tasks"].values()]
     if any(b is None for b in base):
         return None
-    if policy not in RESCORED:
+    if policy not in RESCORED_KINDS:
         return float(np.mean(base))
     seeds = {e["seed"] for e in evals}
     weighted = []
@@ -317,17 +308,13 @@ def compare(
     written from the runs finished so far.
     """
     spec_path = Path(spec_path)
-    out = ensure_build(spec_path, policies, progress, build=train)
+    out = ensure_build(spec_path, policies, build=train)
     from relabel import api
 
     name = api.read_manifest(out)["spec"]["name"]
     root = Path(root) if root is not None else Path("runs") / "compare" / name
     runs = grid(root, policies, range(seeds))
-    fit_many = None
-    if ensemble > 1:
-        from train.ensemble import fit_many as _fit_many
-
-        fit_many = _fit_many
+    many = fit_many if ensemble > 1 else None
     meta = {"command": command, "config": config.to_dict(), "build": str(out)}
 
     def report() -> dict[str, Any]:
@@ -336,5 +323,5 @@ def compare(
         return result
 
     if train:
-        run_grid(out, runs, config, progress, ensemble, fit_many, on_done=report)
+        run_grid(out, runs, config, progress, ensemble, many, on_done=report)
     return report()
