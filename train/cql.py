@@ -18,15 +18,19 @@ actions of a row share one state projection::
 from __future__ import annotations
 
 import contextlib
+import functools
 import math
 from collections.abc import Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 from train.config import TrainConfig
+from train.runtime import tune_allocator
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 ALPHA_PRIME_MAX = 1e6
@@ -204,21 +208,69 @@ class StackedMLP(nn.Module):
         return run_layers(x, self.layers(detach, runs))
 
 
+@functools.cache
+def fused_linear_available() -> bool:
+    """Whether oneDNN's fused matmul + bias + ReLU (``torch.ops.mkldnn._linear_pointwise``) runs here."""
+    if not torch.backends.mkldnn.is_available():
+        return False
+    try:
+        torch.ops.mkldnn._linear_pointwise(torch.ones(2, 3), torch.ones(4, 3), torch.zeros(4), "relu", [], "")
+    except (RuntimeError, AttributeError, NotImplementedError):
+        return False
+    return True
+
+
+class _FusedLinear(torch.autograd.Function):
+    """``y = act(x @ w + b)`` on CPU as one oneDNN matmul with the bias and ReLU applied inside it.
+
+    The forward pass writes the (N, out) activations once instead of three times (matmul, bias,
+    ReLU), which is most of the cost of these memory-bound layers. The backward pass is the
+    usual one: the ReLU mask from the saved output, then two matmuls and the bias sum.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, x: Tensor, w: Tensor, b: Tensor, relu: bool) -> Tensor:  # noqa: D102
+        y = torch.ops.mkldnn._linear_pointwise(x, w.t(), b, "relu" if relu else "none", [], "")
+        ctx.relu = relu
+        ctx.save_for_backward(x, w, y if relu else None)
+        return y
+
+    @staticmethod
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, ...]:  # noqa: D102
+        x, w, y = ctx.saved_tensors
+        if ctx.relu:
+            grad = torch.ops.aten.threshold_backward(grad, y, 0)
+        grad_x = grad.mm(w.t()) if ctx.needs_input_grad[0] else None
+        grad_w = x.t().mm(grad) if ctx.needs_input_grad[1] else None
+        grad_b = grad.sum(0) if ctx.needs_input_grad[2] else None
+        return grad_x, grad_w, grad_b, None
+
+
+def linear(x: Tensor, w: Tensor, b: Tensor, relu: bool) -> Tensor:
+    """``act(x @ w + b)`` for x (N, in), w (in, out), b (out,), in w's dtype.
+
+    On CPU with oneDNN this is :class:`_FusedLinear`; elsewhere a matmul, then in-place bias and
+    ReLU (safe for autograd: the matmul's backward needs only its inputs).
+    """
+    x = x.to(w.dtype)
+    if x.device.type == "cpu" and fused_linear_available():
+        return _FusedLinear.apply(x, w, b.to(w.dtype), relu)
+    y = torch.mm(x, w).add_(b.to(w.dtype))
+    return F.relu_(y) if relu else y
+
+
 def run_layers(h: Tensor, layers: Sequence[tuple[Tensor, Tensor]]) -> Tensor:
     """Apply stacked layers to h (M, N, in), M = R*K; ReLU between layers, none at the end.
 
-    A matmul, then in-place bias and ReLU (faster than baddbmm's beta=1 pass, and safe for
-    autograd: the matmul's backward needs only its inputs). On CPU each member runs its own
-    ``mm`` (faster there than one ``bmm``); elsewhere one ``bmm`` covers all members.
+    On CPU each member runs its own chain of :func:`linear` (faster there than one ``bmm``);
+    elsewhere one ``bmm`` covers all members.
     """
     if h.device.type == "cpu":
         members = list(h.unbind(0))
         for i, (w, b) in enumerate(layers):
             ws, bs = w.reshape(-1, *w.shape[2:]), b.reshape(-1, b.shape[-1])
-            for j, x in enumerate(members):
-                y = torch.mm(x, ws[j])
-                y = y.add_(bs[j].to(y.dtype))
-                members[j] = F.relu_(y) if i < len(layers) - 1 else y
+            relu = i < len(layers) - 1
+            members = [linear(x, ws[j], bs[j], relu) for j, x in enumerate(members)]
         return torch.stack(members)
     for i, (w, b) in enumerate(layers):
         m = w.shape[0] * w.shape[1]
@@ -252,31 +304,25 @@ def critic_values(layers: Sequence[tuple[Tensor, Tensor]], x: Tensor, actions: T
 def _critic_values_per_member(
     layers: Sequence[tuple[Tensor, Tensor]], x: Tensor, actions: Tensor
 ) -> Tensor:
-    """:func:`critic_values` with one chain of ``mm`` per member (faster on CPU).
+    """:func:`critic_values` with one chain of :func:`linear` per member (faster on CPU).
 
-    Each member's activations stay separate tensors from the first layer on, so neither the
-    forward nor the backward pass stacks or splits the large (B * S, H) activations.
+    The first layer sees ``[s, onehot, a_j]`` for every sampled action (the state repeated S
+    times: a narrow input, cheap next to the (B * S, H) activations), so every layer is one
+    fused matmul. Each member's activations stay separate tensors, so neither the forward nor
+    the backward pass stacks or splits the large activations.
     """
     runs, rows, per_row, da = actions.shape
-    w1, b1 = layers[0]
-    k, dx = w1.shape[1], x.shape[-1]
+    dtype = layers[0][0].dtype
     outs = []
-    # In-place ops only on fresh matmul outputs, never on views (a view would make autograd
-    # copy the whole gradient in the backward pass).
     for r in range(runs):
-        flat = actions[r].reshape(rows * per_row, da)
-        for j in range(k):
-            state_part = torch.addmm(b1[r, j], x[r], w1[r, j, :dx])  # (B, H)
-            action_part = torch.mm(flat, w1[r, j, dx:]).view(rows, per_row, -1)  # (B, S, H)
-            hidden = action_part + state_part.unsqueeze(1).to(action_part.dtype)
-            if len(layers) > 1:
-                hidden = F.relu_(hidden)
-            h = hidden.view(rows * per_row, -1)
-            for i, (w, b) in enumerate(layers[1:], start=2):
-                h = torch.mm(h, w[r, j]).add_(b[r, j].to(h.dtype))
-                h = F.relu_(h) if i < len(layers) else h
+        states = x[r].to(dtype).unsqueeze(1).expand(rows, per_row, x.shape[-1])
+        inputs = torch.cat([states, actions[r].to(dtype)], dim=-1).view(rows * per_row, -1)
+        for j in range(layers[0][0].shape[1]):
+            h = inputs
+            for i, (w, b) in enumerate(layers):
+                h = linear(h, w[r, j], b[r, j], relu=i < len(layers) - 1)
             outs.append(h)
-    return torch.stack(outs).view(runs, k, rows, per_row)
+    return torch.stack(outs).view(runs, -1, rows, per_row)
 
 
 def cast_layers(
@@ -302,6 +348,10 @@ class CQL:
         run_chunk: runs per forward/backward pass inside :meth:`update` (same result, different
             speed). Default: all runs on CUDA (one batched pass), 1 on CPU, where large stacked
             activations fall out of cache and a run at a time is faster.
+        run_threads: CPU threads that work on different run chunks at the same time, each with
+            ``torch.get_num_threads() // run_threads`` threads of its own (same result: runs are
+            independent). Default: on CPU with several runs, one per torch thread (small layers
+            scale better across runs than across the cores of one matmul); 1 elsewhere.
     """
 
     def __init__(
@@ -314,6 +364,7 @@ class CQL:
         seeds: Sequence[int] | None = None,
         device: str | torch.device | None = None,
         run_chunk: int | None = None,
+        run_threads: int | None = None,
     ) -> None:
         self.cfg = cfg
         self.obs_dim, self.act_dim, self.n_tasks, self.n_runs = obs_dim, act_dim, n_tasks, n_runs
@@ -321,6 +372,8 @@ class CQL:
         if len(self.seeds) != n_runs:
             raise ValueError(f"need {n_runs} seeds, got {len(self.seeds)}")
         self.device = torch.device(device if device is not None else cfg.device)
+        if self.device.type == "cpu":
+            tune_allocator()
         self.target_entropy = float(cfg.target_entropy) if cfg.target_entropy is not None else -float(act_dim)
         dx = obs_dim + n_tasks
         self.actor = StackedMLP(n_runs, 1, [dx, *cfg.actor_hidden, 2 * act_dim])
@@ -351,6 +404,17 @@ class CQL:
         if run_chunk is None:
             run_chunk = n_runs if self.device.type == "cuda" else 1
         self.run_chunk = max(1, min(run_chunk, n_runs))
+        n_chunks = -(-n_runs // self.run_chunk)
+        threads = torch.get_num_threads()
+        if run_threads is None:
+            run_threads = threads if self.device.type == "cpu" else 1
+        self.run_threads = max(1, min(run_threads, n_chunks))
+        self._pool: ThreadPoolExecutor | None = None
+        if self.run_threads > 1:
+            per_thread = max(1, threads // self.run_threads)
+            self._pool = ThreadPoolExecutor(
+                self.run_threads, "cql-runs", initializer=torch.set_num_threads, initargs=(per_thread,)
+            )
 
     def set_target_bounds(self, low: Sequence[float], high: Sequence[float]) -> None:
         """Per-run bounds of the TD targets (``config.target_clip``), e.g. from the data's rewards."""
@@ -489,12 +553,14 @@ class CQL:
     def update(self, batch: Batch) -> dict[str, Tensor]:
         """One gradient step of every run on ``batch`` (R, B, ...); returns metrics (R,)."""
         self.optimizer.zero_grad(set_to_none=True)
-        parts = []
-        for start in range(0, self.n_runs, self.run_chunk):
-            runs = slice(start, min(start + self.run_chunk, self.n_runs))
-            total, metrics = self.losses(batch.select(runs), runs)
-            total.backward()  # runs are independent: per-chunk backward = one summed backward
-            parts.append(metrics)
+        chunks = [
+            slice(start, min(start + self.run_chunk, self.n_runs))
+            for start in range(0, self.n_runs, self.run_chunk)
+        ]
+        if self._pool is None:
+            parts = [self._backward(batch, runs) for runs in chunks]
+        else:
+            parts = list(self._pool.map(lambda runs: self._backward(batch, runs), chunks))
         self.optimizer.step()
         with torch.no_grad():
             torch._foreach_lerp_(
@@ -502,6 +568,14 @@ class CQL:
             )
         self.steps_done += 1
         return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+
+    def _backward(self, batch: Batch, runs: slice) -> dict[str, Tensor]:
+        """Losses and gradients of some runs. Runs are independent, so per-chunk backward passes
+        (in any order, or at once on several threads) add up to one summed backward: each
+        chunk's gradient is zero outside its own runs' slices of the stacked parameters."""
+        total, metrics = self.losses(batch.select(runs), runs)
+        total.backward()
+        return metrics
 
     # -- inference -------------------------------------------------------------------------
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import sys
 
 import pytest
 import torch
@@ -16,6 +17,8 @@ from train.cql import (
     conservative_loss,
     cql_penalty,
     critic_values,
+    fused_linear_available,
+    linear,
     policy_loss,
     q_loss,
     squashed_sample,
@@ -154,6 +157,66 @@ def test_critic_values_match_per_row_mlp(gen):
                         h = h @ w[r, k] + bias[r, k]
                         h = torch.relu(h) if i < len(layers) - 1 else h
                     assert got[r, k, b, j].item() == pytest.approx(h.item(), rel=1e-4, abs=1e-4)
+
+
+@pytest.mark.skipif(not fused_linear_available(), reason="oneDNN fused linear not available")
+@pytest.mark.parametrize("relu", [True, False])
+def test_fused_linear_matches_plain_matmul(gen, monkeypatch, relu):
+    """The oneDNN path gives matmul + bias + ReLU's outputs and gradients: equal in fp32, and in
+    bf16 at least as close to the fp32 values as the plain bf16 path is."""
+    x0 = torch.randn(300, 16, generator=gen)
+    w0, b0 = torch.randn(16, 24, generator=gen) * 0.3, torch.randn(24, generator=gen)
+
+    def run(dtype: torch.dtype, fused: bool) -> list[torch.Tensor]:
+        monkeypatch.setattr("train.cql.fused_linear_available", lambda: fused)
+        x, w, b = (t.clone().requires_grad_(True) for t in (x0, w0, b0))
+        y = linear(x.to(dtype), w.to(dtype), b.to(dtype), relu)
+        (y.float() * torch.linspace(-1, 1, 24)).sum().backward()
+        return [y.float(), x.grad, w.grad, b.grad]
+
+    reference = run(torch.float32, fused=False)
+    for got, want in zip(run(torch.float32, fused=True), reference, strict=True):
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    if relu:
+        assert (reference[0] == 0).any() and (reference[0] > 0).any()  # the mask is exercised
+
+    def errors(values: list[torch.Tensor]) -> list[float]:
+        return [((v - r).norm() / r.norm()).item() for v, r in zip(values, reference, strict=True)]
+
+    fused_bf16, plain_bf16 = errors(run(torch.bfloat16, True)), errors(run(torch.bfloat16, False))
+    for fused_error, plain_error in zip(fused_bf16, plain_bf16, strict=True):
+        assert fused_error < 0.05
+        assert fused_error <= 1.25 * plain_error + 1e-3
+
+
+def test_fused_linear_skips_gradients_nobody_needs(gen):
+    """Frozen weights (the actor's view of the critic) get no gradient; inputs still do."""
+    x = torch.randn(50, 8, generator=gen, requires_grad=True)
+    w, b = torch.randn(8, 4, generator=gen), torch.randn(4, generator=gen)
+    linear(x, w, b, relu=True).sum().backward()
+    assert x.grad is not None and w.grad is None and b.grad is None
+
+
+def test_run_threads_do_not_change_the_update(gen):
+    """Chunks of runs trained on several threads at once give what one thread gives."""
+    cfg = small_config(cql_lagrange=True)
+    one = CQL(cfg, OBS, ACT, TASKS, n_runs=4, seeds=[0, 1, 2, 3], run_threads=1)
+    many = CQL(cfg, OBS, ACT, TASKS, n_runs=4, seeds=[0, 1, 2, 3], run_threads=3)
+    assert one._pool is None and many.run_threads == 3
+    for _ in range(3):
+        batch = random_batch(gen, 4, 12)
+        got, want = many.update(batch), one.update(batch)
+        for key in want:
+            torch.testing.assert_close(got[key], want[key], rtol=1e-6, atol=1e-6)
+    for mine, theirs in zip(many.critic.parameters(), one.critic.parameters(), strict=True):
+        torch.testing.assert_close(mine, theirs, rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc mallopt")
+def test_allocator_tuning_applies_on_linux():
+    from train.runtime import tune_allocator
+
+    assert tune_allocator() is True
 
 
 # --- weights --------------------------------------------------------------------------------
