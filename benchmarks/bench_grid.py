@@ -1,7 +1,13 @@
 """Throughput of an experiment grid: 15 runs sequentially vs trained as one stacked ensemble.
 
-A grid of R runs (paper profile: 3x256 MLPs for actor and twin critics, 3 tasks x 128 rows per
-batch, 10 sampled actions per source, so 1 + 3 * 10 actions per row) is timed as
+A grid of R runs is timed at one of two shapes (``--shape``):
+
+- ``paper``: the paper profile, 3x256 MLPs for actor and twin critics, 3 tasks x 128 rows per
+  batch, 10 sampled actions per source, so 1 + 3 * 10 actions per row;
+- ``experiments``: the configs in ``experiments/`` (2x128 MLPs, 3 tasks x 32 rows, 4 sampled
+  actions per source);
+
+as
 
 - ``sequential fp32``: R separate R=1 models, one update each (the baseline: a grid run with
   ``train fit`` one run after the other);
@@ -16,7 +22,8 @@ processes hits them alike; the table shows the median over rounds of total run-u
 With CUDA available the same cases also run on the GPU (ratios against the GPU's sequential
 fp32).
 
-    python benchmarks/bench_grid.py [--runs 15] [--rounds 3] [--updates 1] [--chunks default,5]
+    python benchmarks/bench_grid.py [--shape paper|experiments] [--runs 15] [--rounds 3]
+        [--updates 1] [--chunks default,5]
 """
 
 from __future__ import annotations
@@ -26,17 +33,29 @@ import os
 import statistics
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import torch
 
 from train.config import make_config
 from train.cql import CQL, Batch
 
-OBS, ACT, TASKS, PER_TASK, HIDDEN, N_ACTIONS = 4, 2, 3, 128, (256, 256, 256), 10
+OBS, ACT, TASKS = 4, 2, 3
 
 
-def make_batch(runs: int, rows: int, device: str, seed: int = 0) -> Batch:
+@dataclass(frozen=True)
+class Shape:
+    per_task: int  # rows per task in a batch
+    hidden: tuple[int, ...]  # actor and critic widths
+    n_actions: int  # sampled actions per source
+
+
+SHAPES = {"paper": Shape(128, (256, 256, 256), 10), "experiments": Shape(32, (128, 128), 4)}
+
+
+def make_batch(shape: Shape, runs: int, device: str, seed: int = 0) -> Batch:
     g = torch.Generator().manual_seed(seed)
+    rows = TASKS * shape.per_task
     batch = Batch(
         obs=torch.randn(runs, rows, OBS, generator=g),
         action=torch.rand(runs, rows, ACT, generator=g) * 2 - 1,
@@ -44,32 +63,32 @@ def make_batch(runs: int, rows: int, device: str, seed: int = 0) -> Batch:
         next_obs=torch.randn(runs, rows, OBS, generator=g),
         terminal=(torch.rand(runs, rows, generator=g) < 0.01).float(),
         weight=torch.rand(runs, rows, generator=g),
-        task=torch.arange(TASKS).repeat_interleave(PER_TASK).expand(runs, rows).contiguous(),
+        task=torch.arange(TASKS).repeat_interleave(shape.per_task).expand(runs, rows).contiguous(),
     )
     return Batch(**{n: getattr(batch, n).to(device) for n in Batch.__dataclass_fields__})
 
 
-def config(precision: str, device: str):
+def config(shape: Shape, precision: str, device: str):
     return make_config(
         "paper",
         precision=precision,
         device=device,
-        actor_hidden=HIDDEN,
-        critic_hidden=HIDDEN,
-        batch_per_task=PER_TASK,
-        n_sampled_actions=N_ACTIONS,
+        actor_hidden=shape.hidden,
+        critic_hidden=shape.hidden,
+        batch_per_task=shape.per_task,
+        n_sampled_actions=shape.n_actions,
     )
 
 
-def ensemble(precision: str, runs: int, device: str, chunk: int | None) -> Callable[[], None]:
-    model = CQL(config(precision, device), OBS, ACT, TASKS, runs, list(range(runs)), run_chunk=chunk)
-    batch = make_batch(runs, TASKS * PER_TASK, device)
+def ensemble(shape: Shape, precision: str, runs: int, device: str, chunk: int | None) -> Callable[[], None]:
+    model = CQL(config(shape, precision, device), OBS, ACT, TASKS, runs, list(range(runs)), run_chunk=chunk)
+    batch = make_batch(shape, runs, device)
     return lambda: model.update(batch) and None
 
 
-def sequential(precision: str, runs: int, device: str) -> Callable[[], None]:
-    models = [CQL(config(precision, device), OBS, ACT, TASKS, 1, [r]) for r in range(runs)]
-    batches = [make_batch(1, TASKS * PER_TASK, device, seed=r) for r in range(runs)]
+def sequential(shape: Shape, precision: str, runs: int, device: str) -> Callable[[], None]:
+    models = [CQL(config(shape, precision, device), OBS, ACT, TASKS, 1, [r]) for r in range(runs)]
+    batches = [make_batch(shape, 1, device, seed=r) for r in range(runs)]
 
     def step() -> None:
         for model, batch in zip(models, batches, strict=True):
@@ -97,18 +116,20 @@ def round_robin(cases: dict[str, Callable[[], None]], rounds: int, updates: int,
 
 
 def run_device(device: str, args: argparse.Namespace) -> None:
-    runs = args.runs
+    shape, runs = SHAPES[args.shape], args.runs
     chunks = [None if c == "default" else int(c) for c in args.chunks.split(",")]
-    cases: dict[str, Callable[[], None]] = {"sequential fp32": sequential("fp32", runs, device)}
+    cases: dict[str, Callable[[], None]] = {"sequential fp32": sequential(shape, "fp32", runs, device)}
     for precision in ("fp32", "bf16"):
         for chunk in chunks:
             label = "default" if chunk is None else str(chunk)
-            cases[f"ensemble {precision} chunk={label}"] = ensemble(precision, runs, device, chunk)
-    cases["sequential bf16"] = sequential("bf16", runs, device)
-    default_chunk = CQL(config("fp32", device), OBS, ACT, TASKS, runs, run_chunk=None).run_chunk
-    print(f"\n[{device}] R={runs} runs, batch {TASKS}x{PER_TASK} rows, 1+3x{N_ACTIONS} actions/row, "
-          f"actor/critics {'x'.join(map(str, HIDDEN))}, obs {OBS} act {ACT}, default run_chunk "
-          f"{default_chunk}; {args.rounds} rounds x {args.updates} update(s) per case")  # fmt: skip
+            cases[f"ensemble {precision} chunk={label}"] = ensemble(shape, precision, runs, device, chunk)
+    cases["sequential bf16"] = sequential(shape, "bf16", runs, device)
+    default = CQL(config(shape, "fp32", device), OBS, ACT, TASKS, runs, run_chunk=None)
+    kernel = "per-member fused matmuls" if default.per_member else "one bmm per layer"
+    print(f"\n[{device}] shape {args.shape}: R={runs} runs, batch {TASKS}x{shape.per_task} rows, "
+          f"1+3x{shape.n_actions} actions/row, actor/critics {'x'.join(map(str, shape.hidden))}, obs {OBS} "
+          f"act {ACT}; ensemble default: run_chunk {default.run_chunk}, {default.run_threads} "
+          f"thread(s), {kernel}; {args.rounds} rounds x {args.updates} update(s) per case")  # fmt: skip
     times = round_robin(cases, args.rounds, args.updates, device)
     base = runs * args.updates / statistics.median(times["sequential fp32"])
     print(f"{'case':28} {'run-upd/s':>10} {'best':>8} {'vs seq fp32':>12}")
@@ -120,6 +141,7 @@ def run_device(device: str, args: argparse.Namespace) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--shape", choices=sorted(SHAPES), default="paper")
     parser.add_argument("--runs", type=int, default=15)
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--updates", type=int, default=1, help="updates per case per round")

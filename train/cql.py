@@ -36,6 +36,9 @@ LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 ALPHA_PRIME_MAX = 1e6
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 ALL = slice(None)
+# Activation elements per member (rows x actions per row x width) above which, on CPU, a chain of
+# per-member matmuls beats one bmm over all runs (measured by benchmarks/bench_grid.py --shape)
+PER_MEMBER_MIN_ELEMENTS = 1 << 20
 
 
 @dataclass
@@ -259,13 +262,18 @@ def linear(x: Tensor, w: Tensor, b: Tensor, relu: bool) -> Tensor:
     return F.relu_(y) if relu else y
 
 
-def run_layers(h: Tensor, layers: Sequence[tuple[Tensor, Tensor]]) -> Tensor:
+def run_layers(
+    h: Tensor, layers: Sequence[tuple[Tensor, Tensor]], per_member: bool | None = None
+) -> Tensor:
     """Apply stacked layers to h (M, N, in), M = R*K; ReLU between layers, none at the end.
 
-    On CPU each member runs its own chain of :func:`linear` (faster there than one ``bmm``);
-    elsewhere one ``bmm`` covers all members.
+    ``per_member``: each member runs its own chain of :func:`linear` (faster on CPU for large
+    activations); otherwise one ``bmm`` per layer covers all members (GPUs, and small layers on
+    CPU, where per-call overhead dominates). None: per member on CPU.
     """
-    if h.device.type == "cpu":
+    if per_member is None:
+        per_member = h.device.type == "cpu"
+    if per_member:
         members = list(h.unbind(0))
         for i, (w, b) in enumerate(layers):
             ws, bs = w.reshape(-1, *w.shape[2:]), b.reshape(-1, b.shape[-1])
@@ -281,9 +289,16 @@ def run_layers(h: Tensor, layers: Sequence[tuple[Tensor, Tensor]]) -> Tensor:
     return h
 
 
-def critic_values(layers: Sequence[tuple[Tensor, Tensor]], x: Tensor, actions: Tensor) -> Tensor:
-    """Twin Q-values of S actions per row: x (R, B, dx), actions (R, B, S, da) -> (R, K, B, S)."""
-    if x.device.type == "cpu":
+def critic_values(
+    layers: Sequence[tuple[Tensor, Tensor]], x: Tensor, actions: Tensor, per_member: bool | None = None
+) -> Tensor:
+    """Twin Q-values of S actions per row: x (R, B, dx), actions (R, B, S, da) -> (R, K, B, S).
+
+    ``per_member`` as in :func:`run_layers`.
+    """
+    if per_member is None:
+        per_member = x.device.type == "cpu"
+    if per_member:
         return _critic_values_per_member(layers, x, actions)
     runs, rows, per_row, _ = actions.shape
     w1, b1 = layers[0]
@@ -297,7 +312,8 @@ def critic_values(layers: Sequence[tuple[Tensor, Tensor]], x: Tensor, actions: T
     hidden = action_part.view(m, rows, per_row, -1) + state_part.unsqueeze(2)  # (R*K, B, S, H)
     if len(layers) == 1:
         return hidden.view(runs, k, rows, per_row)
-    out = run_layers(F.relu(hidden, inplace=True).view(m, rows * per_row, -1), layers[1:])
+    hidden = F.relu(hidden, inplace=True).view(m, rows * per_row, -1)
+    out = run_layers(hidden, layers[1:], per_member=False)
     return out.view(runs, k, rows, per_row)
 
 
@@ -346,12 +362,16 @@ class CQL:
         seeds: one seed per run (default ``cfg.seed + r``).
         device: torch device (default ``cfg.device``).
         run_chunk: runs per forward/backward pass inside :meth:`update` (same result, different
-            speed). Default: all runs on CUDA (one batched pass), 1 on CPU, where large stacked
-            activations fall out of cache and a run at a time is faster.
+            speed). Default: all runs in one batched pass (``bmm`` over runs and members) on
+            CUDA, and on CPU when a member's critic activations are small (under
+            ``PER_MEMBER_MIN_ELEMENTS``: per-call overhead dominates there); otherwise on CPU
+            one run at a time, each member a chain of fused matmuls.
         run_threads: CPU threads that work on different run chunks at the same time, each with
             ``torch.get_num_threads() // run_threads`` threads of its own (same result: runs are
             independent). Default: on CPU with several runs, one per torch thread (small layers
             scale better across runs than across the cores of one matmul); 1 elsewhere.
+        per_member: run every member (run x twin) as its own chain of matmuls instead of one
+            ``bmm`` per layer over all of them (default: see ``run_chunk``).
     """
 
     def __init__(
@@ -365,6 +385,7 @@ class CQL:
         device: str | torch.device | None = None,
         run_chunk: int | None = None,
         run_threads: int | None = None,
+        per_member: bool | None = None,
     ) -> None:
         self.cfg = cfg
         self.obs_dim, self.act_dim, self.n_tasks, self.n_runs = obs_dim, act_dim, n_tasks, n_runs
@@ -401,8 +422,13 @@ class CQL:
         self.target_low: Tensor | None = None
         self.target_high: Tensor | None = None
         self.steps_done = 0
+        per_row = 1 + 3 * cfg.n_sampled_actions
+        elements = cfg.batch_per_task * n_tasks * per_row * max(cfg.critic_hidden, default=1)
+        if per_member is None:
+            per_member = self.device.type == "cpu" and elements >= PER_MEMBER_MIN_ELEMENTS
+        self.per_member = per_member
         if run_chunk is None:
-            run_chunk = n_runs if self.device.type == "cuda" else 1
+            run_chunk = 1 if self.per_member else n_runs
         self.run_chunk = max(1, min(run_chunk, n_runs))
         n_chunks = -(-n_runs // self.run_chunk)
         threads = torch.get_num_threads()
@@ -443,7 +469,7 @@ class CQL:
         if layers is None:
             layers = cast_layers(self.actor.layers(runs=runs), self._compute_dtype())
         with self._autocast():
-            out = run_layers(x, layers)
+            out = run_layers(x, layers, self.per_member)
         mean, log_std = out.float().chunk(2, dim=-1)
         return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
 
@@ -459,7 +485,7 @@ class CQL:
         if layers is None:
             layers = cast_layers(net.layers(detach, runs), self._compute_dtype())
         with self._autocast():
-            q = critic_values(layers, x, actions)
+            q = critic_values(layers, x, actions, self.per_member)
         return q.float()
 
     def _noise(self, rows: int, runs: slice) -> tuple[Tensor, Tensor]:

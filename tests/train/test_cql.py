@@ -138,7 +138,8 @@ def test_squashed_sample_log_density_matches_formula(gen):
         assert logp[i].item() == pytest.approx(total, rel=1e-4, abs=1e-4)
 
 
-def test_critic_values_match_per_row_mlp(gen):
+@pytest.mark.parametrize("per_member", [True, False])
+def test_critic_values_match_per_row_mlp(gen, per_member):
     sizes = [OBS + TASKS + ACT, 8, 6, 1]
     layers = [
         (torch.randn(R, K, i, o, generator=gen), torch.randn(R, K, o, generator=gen))
@@ -146,7 +147,7 @@ def test_critic_values_match_per_row_mlp(gen):
     ]
     x = torch.randn(R, B, OBS + TASKS, generator=gen)
     actions = torch.randn(R, B, S, ACT, generator=gen)
-    got = critic_values(layers, x, actions)
+    got = critic_values(layers, x, actions, per_member)
     assert got.shape == (R, K, B, S)
     for r in range(R):
         for k in range(K):
@@ -200,8 +201,8 @@ def test_fused_linear_skips_gradients_nobody_needs(gen):
 def test_run_threads_do_not_change_the_update(gen):
     """Chunks of runs trained on several threads at once give what one thread gives."""
     cfg = small_config(cql_lagrange=True)
-    one = CQL(cfg, OBS, ACT, TASKS, n_runs=4, seeds=[0, 1, 2, 3], run_threads=1)
-    many = CQL(cfg, OBS, ACT, TASKS, n_runs=4, seeds=[0, 1, 2, 3], run_threads=3)
+    one = CQL(cfg, OBS, ACT, TASKS, n_runs=4, seeds=[0, 1, 2, 3], run_chunk=1, run_threads=1)
+    many = CQL(cfg, OBS, ACT, TASKS, n_runs=4, seeds=[0, 1, 2, 3], run_chunk=1, run_threads=3)
     assert one._pool is None and many.run_threads == 3
     for _ in range(3):
         batch = random_batch(gen, 4, 12)
@@ -260,11 +261,11 @@ def test_zero_weight_removes_a_row(gen, piece):
 # --- the stacked model ----------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("run_chunk", [1, 2, 3])
-def test_ensemble_equals_separate_runs(gen, run_chunk):
+@pytest.mark.parametrize(("run_chunk", "per_member"), [(1, True), (2, True), (3, False), (2, False)])
+def test_ensemble_equals_separate_runs(gen, run_chunk, per_member):
     cfg = small_config(cql_lagrange=True)
     seeds = [3, 11, 5]
-    stacked = CQL(cfg, OBS, ACT, TASKS, n_runs=3, seeds=seeds, run_chunk=run_chunk)
+    stacked = CQL(cfg, OBS, ACT, TASKS, n_runs=3, seeds=seeds, run_chunk=run_chunk, per_member=per_member)
     singles = [CQL(cfg, OBS, ACT, TASKS, n_runs=1, seeds=[s]) for s in seeds]
     for _ in range(4):
         batch = random_batch(gen, 3, 12)
@@ -281,11 +282,11 @@ def test_ensemble_equals_separate_runs(gen, run_chunk):
             torch.testing.assert_close(mine[r : r + 1], theirs, rtol=1e-4, atol=1e-5)
 
 
-@pytest.mark.parametrize("run_chunk", [1, 3])
-def test_changing_one_runs_data_changes_only_that_run(gen, run_chunk):
+@pytest.mark.parametrize(("run_chunk", "per_member"), [(1, True), (3, False)])
+def test_changing_one_runs_data_changes_only_that_run(gen, run_chunk, per_member):
     cfg = small_config()
-    a = CQL(cfg, OBS, ACT, TASKS, n_runs=3, run_chunk=run_chunk)
-    b = CQL(cfg, OBS, ACT, TASKS, n_runs=3, run_chunk=run_chunk)
+    a = CQL(cfg, OBS, ACT, TASKS, n_runs=3, run_chunk=run_chunk, per_member=per_member)
+    b = CQL(cfg, OBS, ACT, TASKS, n_runs=3, run_chunk=run_chunk, per_member=per_member)
     batch = random_batch(gen, 3, 12)
     other = Batch(**{n: getattr(batch, n).clone() for n in Batch.__dataclass_fields__})
     other.reward[1] += 1.0
@@ -342,12 +343,12 @@ def test_critic_learns_terminal_rewards(gen):
     torch.testing.assert_close(q, batch.reward, atol=0.1, rtol=0)
 
 
-BF16_TOLERANCE = 0.02  # |Q_bf16 - Q_fp32| / (1 + |Q_fp32|) after 300 updates (seen: 0.003)
+BF16_TOLERANCE = 0.02  # |Q_bf16 - Q_fp32| / (1 + |Q_fp32|) after 2000 updates (seen: 0.005)
 
 
 def test_bf16_tracks_fp32(gen):
-    """bf16 matmuls (fp32 weights, optimiser and losses) stay close to fp32 over 300 updates."""
-    batches = [random_batch(gen, 1, 24) for _ in range(300)]
+    """bf16 matmuls (fp32 weights, optimiser and losses) stay close to fp32 over 2000 updates."""
+    batches = [random_batch(gen, 1, 24) for _ in range(2000)]
     probe = random_batch(gen, 1, 64)
     results = {}
     for precision in ("fp32", "bf16"):
