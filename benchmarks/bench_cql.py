@@ -35,6 +35,7 @@ from torch import nn
 
 from train.config import make_config
 from train.cql import CQL, Batch
+from train.runtime import tune_allocator
 
 OBS, ACT, TASKS, ROWS, HIDDEN, N_ACTIONS = 4, 2, 3, 1024, (256, 256, 256), 10
 
@@ -194,6 +195,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=os.cpu_count())
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    # every case (baselines included) runs under the allocator settings CQL applies on CPU
+    print(f"allocator tuned: {tune_allocator()}")
     torch.manual_seed(0)
     print(f"torch {torch.__version__}, {args.threads} threads, batch {ROWS}, 3x256, n={N_ACTIONS}")
     mm32, mm_flops = matmul_case(torch.float32)

@@ -39,6 +39,7 @@ import torch
 
 from train.config import make_config
 from train.cql import CQL, Batch
+from train.runtime import tune_allocator
 
 OBS, ACT, TASKS = 4, 2, 3
 
@@ -150,6 +151,8 @@ def main() -> None:
     parser.add_argument("--cpu", action=argparse.BooleanOptionalAction, default=True)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    # every case (baselines included) runs under the allocator settings CQL applies on CPU
+    print(f"allocator tuned: {tune_allocator()}")
     print(f"torch {torch.__version__}, {args.threads} CPU threads")
     if args.cpu:
         run_device("cpu", args)
