@@ -121,8 +121,9 @@ def compare(
     device: Annotated[str | None, typer.Option(help="cpu or cuda[:N].")] = None,
     run_dir: Annotated[Path | None, typer.Option(
         help="Comparison folder (default runs/compare/<spec name>).")] = None,
-    ensemble: Annotated[int, typer.Option(
-        help="Train up to this many runs at once as one batched model (1: one by one).")] = 1,
+    ensemble: Annotated[int | None, typer.Option(
+        help="Train up to this many runs at once as one batched model (1: one by one; "
+             "default: every policy of one seed at once).")] = None,
     report_only: Annotated[bool, typer.Option(
         "--report-only", help="Write the comparison from finished runs; train nothing.")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.")] = False,
@@ -141,7 +142,9 @@ def compare(
                  "precision": precision.value if precision else None}
     try:
         cfg = make_config(profile.value, config, **overrides)
-        result = run_compare(spec, names, seeds, cfg, run_dir, not quiet, ensemble,
+        if ensemble is not None and ensemble < 1:
+            raise TrainError(f"--ensemble: must be at least 1, got {ensemble}")
+        result = run_compare(spec, names, seeds, cfg, run_dir, not quiet, ensemble or len(names),
                              command=shlex.join(["train", *[a for a in sys.argv[1:] if a != "--report-only"]]),
                              train=not report_only)
     except TrainError as err:

@@ -150,9 +150,23 @@ def run_grid(out: Path, runs: Sequence[RunRef], config: TrainConfig, progress: b
 
 def _fit_chunk(out: Path, chunk: Sequence[RunRef], config: TrainConfig,
                fit_many: Callable[..., Any], progress: bool) -> None:
-    jobs = [Job(r.policy, r.seed, r.run_dir) for r in chunk]
-    resume = any((r.run_dir / "checkpoint.pt").exists() for r in chunk)
-    fit_many(out, jobs, config, resume=resume, progress=progress, rescore=bool(config.rescore_every))
+    """Train a chunk of runs as ensembles, one per checkpointed step: an ensemble steps all its
+    runs together, so runs left at different steps (e.g. by an earlier one-by-one grid) go in
+    separate ensembles, fewest steps first."""
+    groups: dict[int, list[RunRef]] = {}
+    for run in chunk:
+        groups.setdefault(checkpoint_step(run), []).append(run)
+    for step in sorted(groups):
+        jobs = [Job(r.policy, r.seed, r.run_dir) for r in groups[step]]
+        fit_many(out, jobs, config, resume=step > 0, progress=progress, rescore=bool(config.rescore_every))
+
+
+def checkpoint_step(run: RunRef) -> int:
+    """The step a run's checkpoint is at (0 without one)."""
+    from train.checkpoint import load_checkpoint
+
+    path = run.run_dir / "checkpoint.pt"
+    return int(load_checkpoint(path)["step"]) if path.exists() else 0
 
 
 def _grid_bar(progress: bool, total: int, done: int) -> Any:

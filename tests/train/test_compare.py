@@ -102,3 +102,17 @@ def test_compare_with_ensembles_matches_one_by_one(tiny_spec, tmp_path):
         qb = [r["q_loss"] for r in b if "q_loss" in r]
         assert qa == pytest.approx(qb, rel=1e-4)
     assert set(ens["policies"]) == set(seq["policies"])
+
+
+def test_ensembles_continue_runs_left_at_different_steps(tiny_spec, tmp_path):
+    """A grid started one by one (one run ahead of the others) continues as ensembles."""
+    root = tmp_path / "mixed"
+    compare(tiny_spec, ["none"], 1, tiny_config(steps=10), root, progress=False)
+    result = compare(tiny_spec, POLICIES, 1, tiny_config(), root, progress=False, ensemble=3)
+    for policy in POLICIES:
+        run = root / policy / "seed0"
+        assert json.loads((run / "eval.json").read_text())["step"] == 20
+        rows = [json.loads(x) for x in (run / "metrics.jsonl").open()]
+        train_steps = [row["step"] for row in rows if "q_loss" in row]
+        assert train_steps == sorted(set(train_steps))  # nothing trained twice
+        assert result["policies"][policy]["seeds"] == [0]
