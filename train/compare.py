@@ -8,6 +8,8 @@ Layout under the comparison folder ``ROOT`` (default ``runs/compare/<spec name>`
     ROOT/comparison.md          tables: success rates, and the Table 5-style oracle success of
                                 the data each policy shares
     ROOT/comparison.png         grouped bars with 95% error bars
+    ROOT/comparison_curves.png  average success against updates, per policy (mean and 95% CI
+                                over seeds at every evaluation of the finished runs)
 
 A run is finished when its ``eval.json`` is at the configured number of steps; finished runs are
 never rerun, unfinished ones resume from their checkpoint, so a long grid can be stopped and
@@ -186,11 +188,13 @@ def collect(out: Path, runs: Sequence[RunRef], steps: int) -> dict[str, Any]:
     manifest = api.read_manifest(out)
     tasks = list(manifest["tasks"])
     by_policy: dict[str, list[dict[str, Any]]] = {}
+    finished: dict[str, list[RunRef]] = {}
     for run in runs:
         if not is_finished(run, steps):
             continue
         doc = json.loads((run.run_dir / "eval.json").read_text())
         by_policy.setdefault(run.policy, []).append({"seed": run.seed, **doc})
+        finished.setdefault(run.policy, []).append(run)
     result: dict[str, Any] = {"spec": manifest["spec"]["name"], "tasks": tasks, "steps": steps,
                               "policies": {}}
     for policy in dict.fromkeys(r.policy for r in runs):
@@ -203,8 +207,22 @@ def collect(out: Path, runs: Sequence[RunRef], steps: int) -> dict[str, Any]:
         averages = [float(np.mean([e["success"][t] for t in tasks])) for e in evals]
         entry["average"] = _stat(averages)
         entry["shared_oracle_success"] = _shared_success(manifest, policy, evals, runs)
+        entry["curve"] = _curve(finished.get(policy, []), steps)
         result["policies"][policy] = entry
     return result
+
+
+def _curve(runs: Sequence[RunRef], steps: int) -> list[dict[str, Any]]:
+    """Average success at every evaluation step (up to ``steps``) that all ``runs`` share."""
+    per_run = []
+    for run in runs:
+        with (run.run_dir / "metrics.jsonl").open() as f:
+            rows = [json.loads(line) for line in f if line.strip()]
+        per_run.append({int(r["step"]): float(r["success"]) for r in rows if "success" in r})
+    if not per_run:
+        return []
+    common = sorted(set.intersection(*(set(d) for d in per_run)))
+    return [{"step": step, **_stat([d[step] for d in per_run])} for step in common if step <= steps]
 
 
 def _stat(values: list[float]) -> dict[str, Any]:
@@ -249,9 +267,10 @@ def write_outputs(root: Path, result: dict[str, Any], meta: dict[str, Any]) -> N
     _atomic_text(root / "comparison.json", json.dumps(doc, indent=2) + "\n")
     _atomic_text(root / "comparison.csv", _csv(result))
     _atomic_text(root / "comparison.md", _markdown(result, meta))
-    from train.plots import plot_comparison
+    from train.plots import plot_comparison, plot_comparison_curves
 
     plot_comparison(result, root / "comparison.png")
+    plot_comparison_curves(result, root / "comparison_curves.png")
 
 
 def _atomic_text(path: Path, text: str) -> None:
@@ -300,6 +319,15 @@ def _markdown(result: dict[str, Any], meta: dict[str, Any]) -> str:
     for entry in result["policies"].values():
         v = entry["shared_oracle_success"]
         lines.append(f"| {entry['name']} | {'-' if v is None else f'{100 * v:.1f}%'} |")
+    curve_steps = sorted({p["step"] for e in result["policies"].values() for p in e.get("curve") or []})
+    if curve_steps:
+        lines += ["", "Average success (%) at each evaluation, mean over the same seeds:", "",
+                  "| policy | " + " | ".join(str(s) for s in curve_steps) + " |",
+                  "|---|" + "---|" * len(curve_steps)]
+        for entry in result["policies"].values():
+            at = {p["step"]: p for p in entry.get("curve") or []}
+            cells = [f"{100 * at[s]['mean']:.1f}" if s in at else "-" for s in curve_steps]
+            lines.append(f"| {entry['name']} | " + " | ".join(cells) + " |")
     lines += ["", "Command and budget:", "", "```", str(meta.get("command", "")), "```", "",
               "```json", json.dumps(meta.get("config", {}), indent=1), "```", ""]
     return "\n".join(lines)

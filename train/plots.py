@@ -99,3 +99,37 @@ def plot_comparison(result: dict[str, Any], path: str | Path) -> Path:
     plt.close(fig)
     os.replace(tmp, path)
     return path
+
+
+def plot_comparison_curves(result: dict[str, Any], path: str | Path) -> Path:
+    """Average success against updates: one line per policy, mean over seeds, 95% CI band."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 3.6))
+    for entry in result["policies"].values():
+        curve = entry.get("curve") or []
+        if not curve:
+            continue
+        steps = [p["step"] for p in curve]
+        means = [100 * p["mean"] for p in curve]
+        line = ax.plot(steps, means, "-o", ms=3, lw=1.5, label=f"{entry['name']} (n={len(entry['seeds'])})")[0]
+        if all(p["ci95"] is not None for p in curve):
+            low = [m - 100 * p["ci95"] for m, p in zip(means, curve, strict=True)]
+            high = [m + 100 * p["ci95"] for m, p in zip(means, curve, strict=True)]
+            ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.12, lw=0)
+    ax.set_xlabel("update")
+    ax.set_ylabel("average success rate (%)")
+    ax.set_ylim(-2, 100)
+    ax.grid(alpha=0.3)
+    ax.set_title(f"{result['spec']}: mean and 95% CI over seeds")
+    ax.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path

@@ -47,7 +47,7 @@ def tiny_config(**changes):
 def test_compare_writes_all_outputs_matching_runs(tiny_spec, tmp_path):
     root = tmp_path / "cmp"
     result = compare(tiny_spec, POLICIES, 2, tiny_config(), root, progress=False, command="test")
-    for name in ("comparison.md", "comparison.csv", "comparison.json", "comparison.png"):
+    for name in ("comparison.md", "comparison.csv", "comparison.json", "comparison.png", "comparison_curves.png"):
         assert (root / name).stat().st_size > 0
     doc = json.loads((root / "comparison.json").read_text())
     assert list(doc["policies"]) == POLICIES
@@ -67,6 +67,11 @@ def test_compare_writes_all_outputs_matching_runs(tiny_spec, tmp_path):
     assert doc["policies"]["none"]["shared_oracle_success"] is None
     assert result["policies"]["cuds"]["seeds"] == [0, 1]
     assert (root / "cuds" / "seed0" / "rounds" / "rounds.json").is_file()  # rescored in-run
+    for policy in POLICIES:  # the curve's last point is the final evaluation
+        last = doc["policies"][policy]["curve"][-1]
+        assert last["step"] == 20
+        assert last["mean"] == pytest.approx(doc["policies"][policy]["average"]["mean"])
+    assert "Average success (%) at each evaluation" in (root / "comparison.md").read_text()
 
 
 def test_resumed_compare_reruns_nothing(tiny_spec, tmp_path, monkeypatch):
