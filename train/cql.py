@@ -1,18 +1,21 @@
 """Multi-task CQL(H) on stacked ensembles: one object trains R independent runs at once.
 
 Every network is a stack: a linear layer holds weights shaped ``(R, K, in, out)`` (R runs,
-K members: 1 for the actor, 2 for the twin critics) and runs as one ``torch.baddbmm`` over the
-``R * K`` matrices. Runs never mix: each has its own initialisation seed, its own noise
-generator, its own rows of every batch, and its losses are summed over runs (Adam is
-elementwise, so one optimiser over stacked tensors is R independent optimisers).
+K members: 1 for the actor, 2 for the twin critics). Runs never mix: each has its own
+initialisation seed, its own noise generator, its own rows of every batch, and its losses are
+summed over runs (Adam is elementwise, so one optimiser over stacked tensors is R independent
+optimisers).
 
-Batches are tensors shaped ``(R, B, ...)``. The critic's first layer is split into a state part
-(computed once per row) and an action part (computed per sampled action), so the ``1 + 3n``
-actions of a row share one state projection::
+Batches are tensors shaped ``(R, B, ...)``. The critic sees the ``1 + 3n`` actions of a row::
 
     x = [s, onehot(task)]                 (R, B, obs_dim + n_tasks)
-    h1[r, k, b, j] = relu(x[r, b] @ W1x[r, k] + a[r, b, j] @ W1a[r, k] + b1[r, k])
+    h1[r, k, b, j] = relu([x[r, b], a[r, b, j]] @ W1[r, k] + b1[r, k])
     Q[r, k, b, j]  = MLP_rest(h1)          (R, 2, B, S)      S = actions per row
+
+Two ways to compute it, the same numbers: one ``bmm`` per layer over all R * K members (GPUs,
+and small layers on CPU), with the first layer split into a state part computed once per row
+and an action part per sampled action; or, for large activations on CPU, a chain of fused
+oneDNN matmuls per member, chunks of runs on parallel threads.
 """
 
 from __future__ import annotations
