@@ -17,7 +17,7 @@ from pathlib import Path
 def main() -> None:
     src, dst = Path(sys.argv[1]), Path(sys.argv[2])
     dst.mkdir(parents=True, exist_ok=True)
-    for name in ("comparison.md", "comparison.csv", "comparison.json", "comparison.png"):
+    for name in ("comparison.md", "comparison.csv", "comparison.json", "comparison.png", "comparison_curves.png"):
         if (src / name).exists():
             shutil.copy2(src / name, dst / name)
     total = 0.0
