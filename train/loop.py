@@ -434,9 +434,10 @@ def relabel_rescore_hook(out_dir: str | Path, policy: str, run_dir: str | Path) 
 
     It writes the next weights round into ``RUN_DIR/rounds`` (see ``relabel rescore``);
     :func:`fit` then reloads the weights. The tau running average advances by the number of
-    updates since the previous round.
+    updates since the previous round, also across a resume (the previous round's critic step is
+    read back from ``RUN_DIR/rounds/rounds.json``).
     """
-    last = {"step": 0}
+    last = {"step": _last_round_step(Path(run_dir) / "rounds" / "rounds.json")}
 
     def hook(step: int, critic_dir: Path) -> None:
         from relabel import api  # the public library API is the only relabel code train uses
@@ -450,6 +451,14 @@ def relabel_rescore_hook(out_dir: str | Path, policy: str, run_dir: str | Path) 
         last["step"] = step
 
     return hook
+
+
+def _last_round_step(rounds_json: Path) -> int:
+    """Training step of the critic that scored a run's latest round (0 before the first)."""
+    if not rounds_json.is_file():
+        return 0
+    rounds = json.loads(rounds_json.read_text())
+    return int(rounds[-1].get("critic_step") or 0) if rounds else 0
 
 
 def _read_manifest(out_dir: str | Path) -> dict[str, Any]:

@@ -35,3 +35,25 @@ def test_cuds_loop_two_rounds_weights_change(tmp_path, monkeypatch):
         assert ((w1 >= 0) & (w1 <= 1)).all() and (w1[~shared] == 1).all()
         assert not np.allclose(w1[shared], w2[shared])
     assert not (out / "cuds" / "rounds").exists()  # the build itself is untouched
+
+
+def test_resumed_cuds_run_advances_tau_by_the_updates_since_the_last_round(tmp_path, monkeypatch):
+    """A run stopped after round 2 and resumed counts the steps from round 2's critic, not from 0.
+
+    Rounds come every 10 updates except at a run's last step (the run ends there), so the
+    resumed run's first round, at 40, follows round 2 at 20 by 20 updates."""
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari-root"))
+    src = write_point_minari(tmp_path / "src", "point-random-v0")
+    spec = point_spec(tmp_path, {"kind": "minari", "path": str(src)}, sharing=[
+        {"kind": "cuds", "percentile": 50, "tau_min": 0.01, "tau_max": 50.0}])
+    api.build_file(spec)
+    out, run = tmp_path / "out", tmp_path / "run"
+    cfg = make_config("cpu", steps=30, batch_per_task=16, actor_hidden=(16, 16),
+                      critic_hidden=(16, 16), n_sampled_actions=2, log_every=10, eval_every=0,
+                      eval_episodes=0, checkpoint_every=10, rescore_every=10)
+    fit(out, "cuds", cfg, run, progress=False, rescore_hook=relabel_rescore_hook(out, "cuds", run))
+    fit(out, "cuds", cfg.replace(steps=50), run, resume=True, progress=False,
+        rescore_hook=relabel_rescore_hook(out, "cuds", run))
+    records = read_rounds(out, "cuds", run / "rounds")
+    assert [r["critic_step"] for r in records] == [10, 20, 40]
+    assert [r["steps"] for r in records] == [10, 10, 20]
