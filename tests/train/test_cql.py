@@ -16,14 +16,12 @@ from train.cql import (
     alpha_prime_loss,
     conservative_loss,
     cql_penalty,
-    critic_values,
-    fused_linear_available,
-    linear,
     policy_loss,
     q_loss,
     squashed_sample,
     td_target,
 )
+from train.networks import critic_values, fused_linear_available, linear
 
 R, K, B, S = 2, 2, 5, 7
 OBS, ACT, TASKS = 3, 2, 3
@@ -169,7 +167,7 @@ def test_fused_linear_matches_plain_matmul(gen, monkeypatch, relu):
     w0, b0 = torch.randn(16, 24, generator=gen) * 0.3, torch.randn(24, generator=gen)
 
     def run(dtype: torch.dtype, fused: bool) -> list[torch.Tensor]:
-        monkeypatch.setattr("train.cql.fused_linear_available", lambda: fused)
+        monkeypatch.setattr("train.networks.fused_linear_available", lambda: fused)
         x, w, b = (t.clone().requires_grad_(True) for t in (x0, w0, b0))
         y = linear(x.to(dtype), w.to(dtype), b.to(dtype), relu)
         (y.float() * torch.linspace(-1, 1, 24)).sum().backward()
