@@ -93,12 +93,7 @@ def plot_comparison(result: dict[str, Any], path: str | Path) -> Path:
     ax.set_title(f"{result['spec']}: {result['steps']} updates, mean and 95% CI over seeds")
     ax.legend(fontsize=7, ncol=min(5, len(policies)), loc="upper left")
     fig.tight_layout()
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+    return _save(fig, path)
 
 
 def plot_comparison_curves(result: dict[str, Any], path: str | Path) -> Path:
@@ -127,6 +122,13 @@ def plot_comparison_curves(result: dict[str, Any], path: str | Path) -> Path:
     ax.set_title(f"{result['spec']}: mean and 95% CI over seeds")
     ax.legend(fontsize=7, loc="upper left")
     fig.tight_layout()
+    return _save(fig, path)
+
+
+def _save(fig: Any, path: str | Path) -> Path:
+    """Write a figure to a temp name, close it, then rename it into place."""
+    import matplotlib.pyplot as plt
+
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp.png")
     fig.savefig(tmp, dpi=110)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pyarrow.parquet as pq
 
@@ -12,16 +14,26 @@ from train.config import make_config
 from train.loop import fit, read_metrics, relabel_rescore_hook
 
 
-def test_cuds_loop_two_rounds_weights_change(tmp_path, monkeypatch):
+def build_cuds(tmp_path: Path, monkeypatch) -> tuple[Path, Path]:
+    """A tiny cuds build; returns (build folder, run folder)."""
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari-root"))
     src = write_point_minari(tmp_path / "src", "point-random-v0")
     spec = point_spec(tmp_path, {"kind": "minari", "path": str(src)}, sharing=[
         {"kind": "cuds", "percentile": 50, "tau_min": 0.01, "tau_max": 50.0}])
     api.build_file(spec)
-    out, run = tmp_path / "out", tmp_path / "run"
-    cfg = make_config("cpu", steps=40, batch_per_task=16, actor_hidden=(16, 16),
-                      critic_hidden=(16, 16), n_sampled_actions=2, log_every=10, eval_every=0,
-                      eval_episodes=0, checkpoint_every=20, rescore_every=15)
+    return tmp_path / "out", tmp_path / "run"
+
+
+def tiny_config(**changes):
+    base = dict(steps=40, batch_per_task=16, actor_hidden=(16, 16), critic_hidden=(16, 16),
+                n_sampled_actions=2, log_every=10, eval_every=0, eval_episodes=0,
+                checkpoint_every=20, rescore_every=15)
+    return make_config("cpu", **{**base, **changes})
+
+
+def test_cuds_loop_two_rounds_weights_change(tmp_path, monkeypatch):
+    out, run = build_cuds(tmp_path, monkeypatch)
+    cfg = tiny_config()
     fit(out, "cuds", cfg, run, progress=False, rescore_hook=relabel_rescore_hook(out, "cuds", run))
     records = read_rounds(out, "cuds", run / "rounds")
     assert [r["round"] for r in records] == [1, 2]
@@ -42,15 +54,8 @@ def test_resumed_cuds_run_advances_tau_by_the_updates_since_the_last_round(tmp_p
 
     Rounds come every 10 updates except at a run's last step (the run ends there), so the
     resumed run's first round, at 40, follows round 2 at 20 by 20 updates."""
-    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari-root"))
-    src = write_point_minari(tmp_path / "src", "point-random-v0")
-    spec = point_spec(tmp_path, {"kind": "minari", "path": str(src)}, sharing=[
-        {"kind": "cuds", "percentile": 50, "tau_min": 0.01, "tau_max": 50.0}])
-    api.build_file(spec)
-    out, run = tmp_path / "out", tmp_path / "run"
-    cfg = make_config("cpu", steps=30, batch_per_task=16, actor_hidden=(16, 16),
-                      critic_hidden=(16, 16), n_sampled_actions=2, log_every=10, eval_every=0,
-                      eval_episodes=0, checkpoint_every=10, rescore_every=10)
+    out, run = build_cuds(tmp_path, monkeypatch)
+    cfg = tiny_config(steps=30, checkpoint_every=10, rescore_every=10)
     fit(out, "cuds", cfg, run, progress=False, rescore_hook=relabel_rescore_hook(out, "cuds", run))
     fit(out, "cuds", cfg.replace(steps=50), run, resume=True, progress=False,
         rescore_hook=relabel_rescore_hook(out, "cuds", run))
