@@ -254,6 +254,14 @@ def rescore(out: str | Path, policy: str, critic: str | Path, *, round: int | No
                           rounds_dir=Path(rounds_dir) if rounds_dir is not None else None)
 
 
+def read_rounds(out: str | Path, policy: str, rounds_dir: str | Path | None = None) -> list[dict[str, Any]]:
+    """The records of a policy's weight rounds, oldest first: the build's, or those of a training
+    run's own rounds folder (``rounds_dir``; empty when it has none yet)."""
+    from relabel.rounds import read_rounds as _read_rounds
+
+    return _read_rounds(Path(out), policy, Path(rounds_dir) if rounds_dir is not None else None)
+
+
 def write_json(path: Path, obj: Any) -> None:
     """Write JSON atomically: temp name, fsync, rename."""
     tmp = temp_name(path)

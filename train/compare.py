@@ -206,7 +206,7 @@ def collect(out: Path, runs: Sequence[RunRef], steps: int) -> dict[str, Any]:
             entry["tasks"][task] = _stat(values)
         averages = [float(np.mean([e["success"][t] for t in tasks])) for e in evals]
         entry["average"] = _stat(averages)
-        entry["shared_oracle_success"] = _shared_success(manifest, policy, evals, runs)
+        entry["shared_oracle_success"] = _shared_success(out, manifest, policy, evals, runs)
         entry["curve"] = _curve(finished.get(policy, []), steps)
         result["policies"][policy] = entry
     return result
@@ -232,7 +232,7 @@ def _stat(values: list[float]) -> dict[str, Any]:
             "values": values}
 
 
-def _shared_success(manifest: dict[str, Any], policy: str, evals: list[dict[str, Any]],
+def _shared_success(out: Path, manifest: dict[str, Any], policy: str, evals: list[dict[str, Any]],
                     runs: Sequence[RunRef]) -> float | None:
     """Mean over tasks of the true success rate of the data shared to each task (Table 5).
 
@@ -246,13 +246,18 @@ def _shared_success(manifest: dict[str, Any], policy: str, evals: list[dict[str,
         return None
     if policy not in RESCORED_KINDS:
         return float(np.mean(base))
+    from relabel import api
+    from relabel.errors import RelabelError
+
     seeds = {e["seed"] for e in evals}
     weighted = []
     for run in runs:
-        path = run.run_dir / "rounds" / "rounds.json"
-        if run.policy != policy or run.seed not in seeds or not path.is_file():
+        if run.policy != policy or run.seed not in seeds:
             continue
-        rounds = json.loads(path.read_text())
+        try:
+            rounds = api.read_rounds(out, policy, run.run_dir / "rounds")
+        except RelabelError as exc:
+            raise TrainError(str(exc)) from None
         if rounds:
             vals = [t.get("oracle_success_weighted") for t in rounds[-1]["tasks"].values()]
             if all(v is not None for v in vals):

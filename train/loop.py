@@ -437,12 +437,16 @@ def relabel_rescore_hook(out_dir: str | Path, policy: str, run_dir: str | Path) 
     updates since the previous round, also across a resume (the previous round's critic step is
     read back from ``RUN_DIR/rounds/rounds.json``).
     """
-    last = {"step": _last_round_step(Path(run_dir) / "rounds" / "rounds.json")}
+    from relabel import api
+    from relabel.errors import RelabelError
+
+    try:
+        rounds = api.read_rounds(out_dir, policy, Path(run_dir) / "rounds")
+    except RelabelError as exc:
+        raise TrainError(str(exc)) from None
+    last = {"step": int(rounds[-1].get("critic_step") or 0) if rounds else 0}
 
     def hook(step: int, critic_dir: Path) -> None:
-        from relabel import api  # the public library API is the only relabel code train uses
-        from relabel.errors import RelabelError
-
         try:
             api.rescore(out_dir, policy, critic_dir, steps=max(1, step - last["step"]),
                         rounds_dir=Path(run_dir) / "rounds")
@@ -451,14 +455,6 @@ def relabel_rescore_hook(out_dir: str | Path, policy: str, run_dir: str | Path) 
         last["step"] = step
 
     return hook
-
-
-def _last_round_step(rounds_json: Path) -> int:
-    """Training step of the critic that scored a run's latest round (0 before the first)."""
-    if not rounds_json.is_file():
-        return 0
-    rounds = json.loads(rounds_json.read_text())
-    return int(rounds[-1].get("critic_step") or 0) if rounds else 0
 
 
 def _read_manifest(out_dir: str | Path) -> dict[str, Any]:
