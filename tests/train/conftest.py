@@ -11,6 +11,17 @@ import pyarrow.parquet as pq
 import pytest
 
 OBS_DIM, ACT_DIM = 3, 2
+# Trainer settings small enough for a test to train in a second (each file sets its steps)
+TINY_TRAINER = dict(
+    actor_hidden=(16, 16),
+    critic_hidden=(16, 16),
+    batch_per_task=8,
+    n_sampled_actions=3,
+    log_every=10,
+    eval_every=0,
+    eval_episodes=0,
+    checkpoint_every=20,
+)
 TASKS = ["far-corner", "left-middle", "bottom"]
 SEGMENT = 10
 
@@ -150,3 +161,10 @@ def make_round():
 def dims() -> tuple[int, int]:
     """(obs_dim, act_dim) of the fake build."""
     return OBS_DIM, ACT_DIM
+
+
+def tiny_config(base: dict, **changes):
+    """A ``cpu``-profile config from ``base`` (e.g. :data:`TINY_TRAINER` plus steps) and changes."""
+    from train.config import make_config
+
+    return make_config("cpu", **{**base, **changes})

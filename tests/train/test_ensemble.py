@@ -15,22 +15,13 @@ import torch
 
 import train
 import train.ensemble as ensemble
+from tests.train.conftest import TINY_TRAINER, tiny_config
 from train.checkpoint import load_checkpoint
-from train.config import ConfigError, TrainError, load_config, make_config
+from train.config import ConfigError, TrainError, load_config
 from train.ensemble import Job, fit_many
 from train.loop import evaluate_run, fit, read_metrics
 
-TINY = dict(
-    actor_hidden=(16, 16),
-    critic_hidden=(16, 16),
-    batch_per_task=8,
-    n_sampled_actions=3,
-    steps=30,
-    log_every=10,
-    eval_every=0,
-    eval_episodes=0,
-    checkpoint_every=20,
-)
+TINY = {**TINY_TRAINER, "steps": 30}
 REAL_PLOTS = {"test_ensemble_equals_separate_fits"}
 METRICS = ("q_loss", "policy_loss", "cql_gap", "q_mean", "alpha", "entropy")
 RUN_FILES = ("config.json", "run.json", "checkpoint.pt", "metrics.jsonl", "curves.png",
@@ -52,7 +43,7 @@ def quick_plots(request, monkeypatch):
 
 
 def tiny(**changes):
-    return make_config("cpu", **{**TINY, **changes})
+    return tiny_config(TINY, **changes)
 
 
 def train_rows(run_dir: Path) -> list[dict]:

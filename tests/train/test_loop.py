@@ -12,6 +12,7 @@ import torch
 from typer.testing import CliRunner
 
 import train
+from tests.train.conftest import TINY_TRAINER, tiny_config
 from train.checkpoint import (
     CheckpointError,
     load_checkpoint,
@@ -23,21 +24,11 @@ from train.config import ConfigError, TrainError, load_config, make_config
 from train.cql import CQL
 from train.loop import fit, read_metrics
 
-TINY = dict(
-    actor_hidden=(16, 16),
-    critic_hidden=(16, 16),
-    batch_per_task=8,
-    n_sampled_actions=3,
-    steps=40,
-    log_every=10,
-    eval_every=0,
-    eval_episodes=0,
-    checkpoint_every=20,
-)
+TINY = {**TINY_TRAINER, "steps": 40}
 
 
 def tiny(**changes) -> object:
-    return make_config("cpu", **{**TINY, **changes})
+    return tiny_config(TINY, **changes)
 
 
 def train_rows(run_dir) -> list[dict]:
