@@ -19,9 +19,10 @@ def tune_allocator() -> bool:
 
     A CQL update allocates and frees tens of MB of activations. By default glibc serves blocks
     over its dynamic mmap threshold with fresh ``mmap`` pages and gives them back on ``free``, so
-    every update page-faults its activations in again. With a fixed 32 MiB mmap threshold, a 1 GiB trim threshold and one arena (the
-    ensemble's worker threads would otherwise each grow and trim their own), the same memory
-    is reused from the second update on. Results are unchanged; only where blocks live differs.
+    every update page-faults its activations in again. With a fixed 32 MiB mmap threshold, a
+    1 GiB trim threshold and one arena (the ensemble's worker threads would otherwise each grow
+    and trim their own), the same memory is reused from the second update on. Results are
+    unchanged; only where blocks live differs.
     Returns whether the settings were applied (False off glibc, e.g. macOS or musl).
     """
     if not sys.platform.startswith("linux"):
