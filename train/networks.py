@@ -6,8 +6,9 @@ for twin critics). Two ways to apply a stack, the same numbers:
 - one ``bmm`` per layer over all R * K members (GPUs, and small layers on CPU, where per-call
   overhead dominates), the critic's first layer split into a state part computed once per row
   and an action part per sampled action;
-- per member, a chain of :func:`linear` calls (large activations on CPU), each one oneDNN
-  matmul with the bias and ReLU fused into it where oneDNN is available.
+- per member, one :func:`mlp` (large activations on CPU): a oneDNN matmul per layer with the
+  bias and ReLU fused into it where oneDNN is available, and a backward pass whose
+  elementwise work runs as native kernels (:mod:`train.kernels`).
 """
 
 from __future__ import annotations
@@ -20,6 +21,8 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from train import kernels
 
 ALL = slice(None)
 # Activation elements per member (rows x actions per row x width) above which, on CPU, a chain of
@@ -72,43 +75,77 @@ def fused_linear_available() -> bool:
     return True
 
 
-class _FusedLinear(torch.autograd.Function):
-    """``y = act(x @ w + b)`` on CPU as one oneDNN matmul with the bias and ReLU applied inside it.
+def _affine(x: Tensor, w_t: Tensor, b: Tensor, relu: bool) -> Tensor:
+    """``act(x @ w + b)`` from ``w_t = w.T`` (out, in): one oneDNN matmul with the bias and ReLU
+    inside it where available."""
+    if x.device.type == "cpu" and fused_linear_available():
+        return torch.ops.mkldnn._linear_pointwise(x, w_t, b, "relu" if relu else "none", [], "")
+    y = torch.addmm(b, x, w_t.t())
+    return F.relu_(y) if relu else y
 
-    The forward pass writes the (N, out) activations once instead of three times (matmul, bias,
-    ReLU), which is most of the cost of these memory-bound layers. The backward pass is the
-    usual one: the ReLU mask from the saved output, then two matmuls and the bias sum.
+
+class _MemberMLP(torch.autograd.Function):
+    """One member's ReLU MLP with its forward and backward passes written out.
+
+    Forward: one fused matmul + bias + ReLU per layer (:func:`_affine`), so each (N, out)
+    activation is written once. Backward, from the last layer down: the weight gradient
+    ``h.T @ g`` and the input gradient ``g @ w.T`` are matmuls; the ReLU mask and the next
+    layer's bias gradient are one pass of a native kernel (:mod:`train.kernels`) over that
+    input gradient, in place; a one-output layer (the critic's) needs no matmul at all: its
+    outer product, mask, bias sum and weight gradient are one kernel pass. Without the
+    kernels, the same steps run as torch ops.
+    Inputs: ``x, w_0, b_0, w_1, b_1, ...`` (x (N, in), w_i (in_i, out_i), b_i (out_i,)).
     """
 
     @staticmethod
-    def forward(ctx: Any, x: Tensor, w: Tensor, b: Tensor, relu: bool) -> Tensor:  # noqa: D102
-        y = torch.ops.mkldnn._linear_pointwise(x, w.t(), b, "relu" if relu else "none", [], "")
-        ctx.relu = relu
-        ctx.save_for_backward(x, w, y if relu else None)
-        return y
+    def forward(ctx: Any, x: Tensor, *params: Tensor) -> Tensor:  # noqa: D102
+        n = len(params) // 2
+        transposed = [w.t() for w in params[0::2]]  # (out, in) views, as oneDNN's linear takes them
+        hidden = [x]
+        for i in range(n):
+            hidden.append(_affine(hidden[-1], transposed[i], params[2 * i + 1], relu=i < n - 1))
+        ctx.save_for_backward(*hidden[:-1], *transposed)
+        return hidden[-1]
 
     @staticmethod
     def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, ...]:  # noqa: D102
-        x, w, y = ctx.saved_tensors
-        if ctx.relu:
-            grad = torch.ops.aten.threshold_backward(grad, y, 0)
-        grad_x = grad.mm(w.t()) if ctx.needs_input_grad[0] else None
-        grad_w = x.t().mm(grad) if ctx.needs_input_grad[1] else None
-        grad_b = grad.sum(0) if ctx.needs_input_grad[2] else None
-        return grad_x, grad_w, grad_b, None
+        saved = ctx.saved_tensors
+        n = len(saved) // 2
+        inputs, transposed, need = saved[:n], saved[n:], ctx.needs_input_grad
+        grads: list[Tensor | None] = [None] * (1 + 2 * n)
+        g, bias_grad = grad.contiguous(), None  # dL/d(pre-activation) of layer i, its column sums
+        for i in reversed(range(n)):
+            h, w_t = inputs[i], transposed[i]
+            below, below_bias = None, None  # the same two for layer i - 1
+            if i > 0 and g.shape[1] == 1 and kernels.supports(g, w_t, h):
+                below, below_bias, weight_grad = kernels.outer_relu_backward(g.view(-1), w_t.view(-1), h)
+                if need[1 + 2 * i]:
+                    grads[1 + 2 * i] = weight_grad.to(w_t.dtype).view(-1, 1)
+            else:
+                if need[1 + 2 * i]:
+                    grads[1 + 2 * i] = h.t().mm(g)
+                if i > 0:
+                    below = g.mm(w_t)
+                    if kernels.supports(below, h):
+                        below, below_bias = kernels.relu_backward_colsum(below, h, out=below)
+                    else:
+                        below = torch.ops.aten.threshold_backward(below, h, 0)
+                elif need[0]:
+                    grads[0] = g.mm(w_t)
+            if need[2 + 2 * i]:
+                grads[2 + 2 * i] = (g.sum(0) if bias_grad is None else bias_grad).to(w_t.dtype)
+            g, bias_grad = below, below_bias
+        return tuple(grads)
 
 
-def linear(x: Tensor, w: Tensor, b: Tensor, relu: bool) -> Tensor:
-    """``act(x @ w + b)`` for x (N, in), w (in, out), b (out,), in w's dtype.
+def mlp(x: Tensor, layers: Sequence[tuple[Tensor, Tensor]]) -> Tensor:
+    """One member's MLP, ReLU between layers: x (N, in), layers of w (in, out) and b (out,).
 
-    On CPU with oneDNN this is :class:`_FusedLinear`; elsewhere a matmul, then in-place bias and
-    ReLU (safe for autograd: the matmul's backward needs only its inputs).
+    Runs in the weights' dtype (x and the biases are cast to it) as :class:`_MemberMLP`.
     """
-    x = x.to(w.dtype)
-    if x.device.type == "cpu" and fused_linear_available():
-        return _FusedLinear.apply(x, w, b.to(w.dtype), relu)
-    y = torch.mm(x, w).add_(b.to(w.dtype))
-    return F.relu_(y) if relu else y
+    dtype = layers[0][0].dtype
+    params = [t for w, b in layers for t in (w, b.to(dtype))]
+    return _MemberMLP.apply(x.to(dtype).contiguous(), *params)
 
 
 def run_layers(
@@ -116,19 +153,15 @@ def run_layers(
 ) -> Tensor:
     """Apply stacked layers to h (M, N, in), M = R*K; ReLU between layers, none at the end.
 
-    ``per_member``: each member runs its own chain of :func:`linear` (faster on CPU for large
+    ``per_member``: each member runs as its own :func:`mlp` (faster on CPU for large
     activations); otherwise one ``bmm`` per layer covers all members (GPUs, and small layers on
     CPU, where per-call overhead dominates). None: per member on CPU.
     """
     if per_member is None:
         per_member = h.device.type == "cpu"
     if per_member:
-        members = list(h.unbind(0))
-        for i, (w, b) in enumerate(layers):
-            ws, bs = w.reshape(-1, *w.shape[2:]), b.reshape(-1, b.shape[-1])
-            relu = i < len(layers) - 1
-            members = [linear(x, ws[j], bs[j], relu) for j, x in enumerate(members)]
-        return torch.stack(members)
+        flat = [(w.reshape(-1, *w.shape[2:]), b.reshape(-1, b.shape[-1])) for w, b in layers]
+        return torch.stack([mlp(x, [(w[j], b[j]) for w, b in flat]) for j, x in enumerate(h.unbind(0))])
     for i, (w, b) in enumerate(layers):
         m = w.shape[0] * w.shape[1]
         h = torch.bmm(h, w.reshape(m, *w.shape[2:]))
@@ -169,7 +202,7 @@ def critic_values(
 def _critic_values_per_member(
     layers: Sequence[tuple[Tensor, Tensor]], x: Tensor, actions: Tensor
 ) -> Tensor:
-    """:func:`critic_values` with one chain of :func:`linear` per member (faster on CPU).
+    """:func:`critic_values` with one :func:`mlp` per member (faster on CPU).
 
     The first layer sees ``[s, onehot, a_j]`` for every sampled action (the state repeated S
     times: a narrow input, cheap next to the (B * S, H) activations), so every layer is one
@@ -183,10 +216,7 @@ def _critic_values_per_member(
         states = x[r].to(dtype).unsqueeze(1).expand(rows, per_row, x.shape[-1])
         inputs = torch.cat([states, actions[r].to(dtype)], dim=-1).view(rows * per_row, -1)
         for j in range(layers[0][0].shape[1]):
-            h = inputs
-            for i, (w, b) in enumerate(layers):
-                h = linear(h, w[r, j], b[r, j], relu=i < len(layers) - 1)
-            outs.append(h)
+            outs.append(mlp(inputs, [(w[r, j], b[r, j]) for w, b in layers]))
     return torch.stack(outs).view(runs, -1, rows, per_row)
 
 

@@ -8,6 +8,7 @@ import sys
 import pytest
 import torch
 
+from train import kernels
 from train.config import make_config
 from train.cql import (
     CQL,
@@ -21,7 +22,7 @@ from train.cql import (
     squashed_sample,
     td_target,
 )
-from train.networks import critic_values, fused_linear_available, linear
+from train.networks import critic_values, mlp
 
 R, K, B, S = 2, 2, 5, 7
 OBS, ACT, TASKS = 3, 2, 3
@@ -158,42 +159,59 @@ def test_critic_values_match_per_row_mlp(gen, per_member):
                     assert got[r, k, b, j].item() == pytest.approx(h.item(), rel=1e-4, abs=1e-4)
 
 
-@pytest.mark.skipif(not fused_linear_available(), reason="oneDNN fused linear not available")
-@pytest.mark.parametrize("relu", [True, False])
-def test_fused_linear_matches_plain_matmul(gen, monkeypatch, relu):
-    """The oneDNN path gives matmul + bias + ReLU's outputs and gradients: equal in fp32, and in
-    bf16 at least as close to the fp32 values as the plain bf16 path is."""
-    x0 = torch.randn(300, 16, generator=gen)
-    w0, b0 = torch.randn(16, 24, generator=gen) * 0.3, torch.randn(24, generator=gen)
+def plain_mlp(x: torch.Tensor, layers: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
+    for i, (w, b) in enumerate(layers):
+        x = x @ w + b
+        x = torch.relu(x) if i < len(layers) - 1 else x
+    return x
 
-    def run(dtype: torch.dtype, fused: bool) -> list[torch.Tensor]:
-        monkeypatch.setattr("train.networks.fused_linear_available", lambda: fused)
-        x, w, b = (t.clone().requires_grad_(True) for t in (x0, w0, b0))
-        y = linear(x.to(dtype), w.to(dtype), b.to(dtype), relu)
-        (y.float() * torch.linspace(-1, 1, 24)).sum().backward()
-        return [y.float(), x.grad, w.grad, b.grad]
 
-    reference = run(torch.float32, fused=False)
-    for got, want in zip(run(torch.float32, fused=True), reference, strict=True):
+@pytest.mark.parametrize("native", [True, False])
+@pytest.mark.parametrize("sizes", [(9, 24, 37, 1), (16, 24, 3), (5, 1)], ids=["critic", "actor", "one-layer"])
+def test_member_mlp_matches_plain_autograd(gen, monkeypatch, native, sizes):
+    """:func:`mlp` (fused forward, written-out backward, native kernels or their torch
+    equivalents) gives plain autograd's outputs and gradients: equal in fp32, and in bf16 at
+    least as close to the fp32 values as plain bf16 autograd is."""
+    if native and not kernels.available():
+        pytest.skip("native kernels not built here")
+    monkeypatch.setattr("train.kernels.available", lambda: native)
+    x0 = torch.randn(300, sizes[0], generator=gen)
+    params0 = []
+    for i, o in zip(sizes[:-1], sizes[1:], strict=True):
+        params0 += [torch.randn(i, o, generator=gen) * 0.4, torch.randn(o, generator=gen) * 0.3]
+    probe = torch.linspace(-1, 1, sizes[-1])
+
+    def run(dtype: torch.dtype, written_out: bool) -> list[torch.Tensor]:
+        x, *params = (t.clone().requires_grad_(True) for t in (x0, *params0))
+        layers = [(w.to(dtype), b.to(dtype)) for w, b in zip(params[0::2], params[1::2], strict=True)]
+        y = mlp(x, layers) if written_out else plain_mlp(x.to(dtype), layers)
+        (y.float() * probe).sum().backward()
+        return [y.float(), x.grad, *(p.grad for p in params)]
+
+    if len(sizes) > 2:  # the ReLU masks are exercised
+        first = x0 @ params0[0] + params0[1]
+        assert (first < 0).any() and (first > 0).any()
+    reference = run(torch.float32, written_out=False)
+    for got, want in zip(run(torch.float32, written_out=True), reference, strict=True):
         torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
-    if relu:
-        assert (reference[0] == 0).any() and (reference[0] > 0).any()  # the mask is exercised
 
     def errors(values: list[torch.Tensor]) -> list[float]:
         return [((v - r).norm() / r.norm()).item() for v, r in zip(values, reference, strict=True)]
 
-    fused_bf16, plain_bf16 = errors(run(torch.bfloat16, True)), errors(run(torch.bfloat16, False))
-    for fused_error, plain_error in zip(fused_bf16, plain_bf16, strict=True):
-        assert fused_error < 0.05
-        assert fused_error <= 1.25 * plain_error + 1e-3
+    ours, plain = errors(run(torch.bfloat16, True)), errors(run(torch.bfloat16, False))
+    for our_error, plain_error in zip(ours, plain, strict=True):
+        assert our_error < 0.1, (ours, plain)
+        assert our_error <= 1.25 * plain_error + 1e-3
 
 
-def test_fused_linear_skips_gradients_nobody_needs(gen):
+def test_member_mlp_skips_gradients_nobody_needs(gen):
     """Frozen weights (the actor's view of the critic) get no gradient; inputs still do."""
     x = torch.randn(50, 8, generator=gen, requires_grad=True)
-    w, b = torch.randn(8, 4, generator=gen), torch.randn(4, generator=gen)
-    linear(x, w, b, relu=True).sum().backward()
-    assert x.grad is not None and w.grad is None and b.grad is None
+    layers = [(torch.randn(8, 16, generator=gen), torch.randn(16, generator=gen)),
+              (torch.randn(16, 1, generator=gen), torch.randn(1, generator=gen))]  # fmt: skip
+    mlp(x, layers).sum().backward()
+    assert x.grad is not None and x.grad.abs().sum() > 0
+    assert all(t.grad is None for layer in layers for t in layer)
 
 
 def test_run_threads_do_not_change_the_update(gen):

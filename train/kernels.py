@@ -1,0 +1,153 @@
+"""Native CPU kernels for the backward pass of ReLU MLPs (``train/native/relu_backward.c``).
+
+On CPU, the backward pass of a (rows x 256) layer spends as long on memory-bound elementwise
+work as on its matmuls: the ReLU mask, the bias gradient (a column sum) and, for the critic's
+one-output layer, an outer product and a matrix-vector product, each one full pass over the
+activations. The C kernels do each layer's share in one pass. They are compiled on first use
+with the system C compiler (``$CC``, else ``cc``; ``-O3 -march=native``) into
+``$RELABEL_CACHE/kernels`` (default ``~/.cache/relabel/kernels``), keyed by the source, the
+compiler and the CPU, and loaded with ctypes.
+
+Without a compiler, or with ``RELABEL_NATIVE_KERNELS=0``, :func:`available` is False and
+callers use the torch equivalents; results are the same up to float summation order.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import warnings
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+SOURCE = Path(__file__).with_name("native") / "relu_backward.c"
+_DTYPES = {torch.float32: 0, torch.bfloat16: 1}
+_P, _I64, _INT = ctypes.c_void_p, ctypes.c_int64, ctypes.c_int
+
+
+def cache_dir() -> Path:
+    """Where compiled kernels live: ``$RELABEL_CACHE/kernels`` or ``~/.cache/relabel/kernels``."""
+    root = os.environ.get("RELABEL_CACHE")
+    return (Path(root).expanduser() if root else Path.home() / ".cache" / "relabel") / "kernels"
+
+
+def _cpu_signature() -> str:
+    """The CPU model and feature flags (``-march=native`` code runs only where they match)."""
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return platform.processor() or platform.machine()
+    keep = [line for line in lines if line.startswith(("model name", "flags", "Features", "CPU part"))]
+    return "\n".join(dict.fromkeys(keep))
+
+
+def _compile(compiler: str, source: bytes, target: Path) -> None:
+    """Compile ``source`` into the shared library ``target``, atomically (no half-written file)."""
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
+        src, lib = Path(tmp) / "kernels.c", Path(tmp) / target.name
+        src.write_bytes(source)
+        cmd = [compiler, "-O3", "-march=native", "-shared", "-fPIC", "-o", str(lib), str(src), "-lpthread", "-lm"]
+        subprocess.run(cmd, check=True, capture_output=True, timeout=120)
+        os.replace(lib, target)
+
+
+@functools.cache
+def library() -> ctypes.CDLL | None:
+    """The compiled kernels, building them if needed; None when disabled or not buildable."""
+    if os.environ.get("RELABEL_NATIVE_KERNELS", "1") == "0" or platform.system() != "Linux":
+        return None
+    compiler = shutil.which(os.environ.get("CC", "cc"))
+    if compiler is None:
+        return None
+    source = SOURCE.read_bytes()
+    key = hashlib.sha256(b"\0".join([source, compiler.encode(), _cpu_signature().encode()])).hexdigest()[:16]
+    target = cache_dir() / f"relu_backward-{key}.so"
+    try:
+        if not target.exists():
+            _compile(compiler, source, target)
+        lib = ctypes.CDLL(str(target))
+    except (OSError, subprocess.SubprocessError) as err:
+        detail = getattr(err, "stderr", b"") or b""
+        warnings.warn(
+            f"native training kernels unavailable ({compiler}: {err} {detail.decode(errors='replace')[:200]}); "
+            "using torch ops",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+        return None
+    lib.relu_backward_colsum.argtypes = [_INT, _P, _P, _P, _P, _I64, _I64, _INT]
+    lib.outer_relu_backward.argtypes = [_INT, _P, _P, _P, _P, _P, _P, _I64, _I64, _INT]
+    lib.relu_backward_colsum.restype = lib.outer_relu_backward.restype = _INT
+    return lib
+
+
+def available() -> bool:
+    """Whether the native kernels are built and loaded."""
+    return library() is not None
+
+
+def supports(*tensors: Tensor) -> bool:
+    """Whether the kernels can take these tensors: CPU, contiguous, one dtype (float32 or bfloat16)."""
+    dtype = tensors[0].dtype
+    return (
+        dtype in _DTYPES
+        and all(t.device.type == "cpu" and t.is_contiguous() and t.dtype == dtype for t in tensors)
+        and available()
+    )
+
+
+def _threads() -> int:
+    return max(1, torch.get_num_threads())
+
+
+def relu_backward_colsum(grad: Tensor, y: Tensor, out: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """``grad`` masked by ``y > 0`` (y: the ReLU's output), and its column sums (float32).
+
+    ``grad`` and ``y`` are (n, h), contiguous, same dtype; ``out`` may be ``grad`` (in place).
+    """
+    n, h = y.shape
+    out = torch.empty_like(grad) if out is None else out
+    partial = torch.zeros(_threads(), h, dtype=torch.float32)
+    lib = library()
+    assert lib is not None and supports(grad, y, out) and grad.shape == y.shape == out.shape
+    used = lib.relu_backward_colsum(
+        _DTYPES[y.dtype], grad.data_ptr(), y.data_ptr(), out.data_ptr(), partial.data_ptr(), n, h, partial.shape[0]
+    )
+    return out, partial[:used].sum(0)
+
+
+def outer_relu_backward(grad: Tensor, w: Tensor, y: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """For a one-output layer ``q = y @ w + b`` after a ReLU (y (n, h), w (h,), grad (n,)):
+
+    returns the gradient at the ReLU's input, ``outer(grad, w)`` masked by ``y > 0`` (n, h),
+    its column sums (the ReLU layer's bias gradient, float32), and ``y.T @ grad`` (the
+    weight gradient, float32).
+    """
+    n, h = y.shape
+    out = torch.empty_like(y)
+    partial = torch.zeros(2, _threads(), h, dtype=torch.float32)
+    lib = library()
+    assert lib is not None and supports(grad, w, y) and grad.shape == (n,) and w.shape == (h,)
+    used = lib.outer_relu_backward(
+        _DTYPES[y.dtype],
+        grad.data_ptr(),
+        w.data_ptr(),
+        y.data_ptr(),
+        out.data_ptr(),
+        partial[0].data_ptr(),
+        partial[1].data_ptr(),
+        n,
+        h,
+        partial.shape[1],
+    )
+    sums = partial[:, :used].sum(1)
+    return out, sums[0], sums[1]

@@ -1,0 +1,149 @@
+/* Backward-pass kernels for ReLU MLP layers on CPU (float32 and bfloat16, row-major).
+ *
+ * Each kernel makes one pass over an (n, h) activation and does what would otherwise take
+ * two or three memory-bound passes: the ReLU mask, the bias gradient (a column sum) and, for a
+ * layer with one output, the outer product and the weight gradient. Column sums are
+ * accumulated in float32, one partial row per thread (colsum[t * h + c]); the caller adds them.
+ * Rows are split over `threads` POSIX threads. Built and loaded by train/kernels.py.
+ */
+#include <math.h>
+#include <pthread.h>
+#include <stdint.h>
+#include <string.h>
+
+enum { F32 = 0, BF16 = 1, MAX_THREADS = 64, MIN_ROWS_PER_THREAD = 2048 };
+
+static inline float bf16_to_f32(uint16_t v) {
+    uint32_t u = (uint32_t)v << 16;
+    float f;
+    memcpy(&f, &u, sizeof f);
+    return f;
+}
+
+/* Round to nearest even, as torch does; NaN stays a (quiet) NaN. */
+static inline uint16_t f32_to_bf16(float f) {
+    uint32_t u;
+    memcpy(&u, &f, sizeof u);
+    uint16_t rounded = (uint16_t)((u + 0x7fffu + ((u >> 16) & 1u)) >> 16);
+    return isnan(f) ? (uint16_t)((u >> 16) | 0x40u) : rounded;
+}
+
+typedef struct {
+    int dtype;
+    const void *grad; /* relu: (n, h) incoming gradient; outer: (n,) */
+    const void *w;    /* outer: (h,) weights of the one-output layer */
+    const void *y;    /* (n, h) ReLU outputs */
+    void *out;        /* (n, h) result; relu: may be grad itself */
+    float *colsum;    /* (h,) partial column sums of out */
+    float *wgrad;     /* outer: (h,) partial sums of y[i, c] * grad[i] */
+    int64_t row0, row1, h;
+} job_t;
+
+static void relu_rows(const job_t *job) {
+    const int64_t h = job->h;
+    float *cs = job->colsum;
+    if (job->dtype == F32) {
+        const float *g = job->grad, *y = job->y;
+        float *o = job->out;
+        for (int64_t i = job->row0; i < job->row1; i++) {
+            const float *gi = g + i * h, *yi = y + i * h;
+            float *oi = o + i * h;
+            for (int64_t c = 0; c < h; c++) {
+                float v = yi[c] > 0.0f ? gi[c] : 0.0f;
+                oi[c] = v;
+                cs[c] += v;
+            }
+        }
+    } else {
+        const uint16_t *g = job->grad, *y = job->y;
+        uint16_t *o = job->out;
+        for (int64_t i = job->row0; i < job->row1; i++) {
+            const uint16_t *gi = g + i * h, *yi = y + i * h;
+            uint16_t *oi = o + i * h;
+            for (int64_t c = 0; c < h; c++) {
+                uint16_t v = bf16_to_f32(yi[c]) > 0.0f ? gi[c] : (uint16_t)0;
+                oi[c] = v;
+                cs[c] += bf16_to_f32(v);
+            }
+        }
+    }
+}
+
+static void outer_rows(const job_t *job) {
+    const int64_t h = job->h;
+    float *cs = job->colsum, *wg = job->wgrad;
+    if (job->dtype == F32) {
+        const float *g = job->grad, *w = job->w, *y = job->y;
+        float *o = job->out;
+        for (int64_t i = job->row0; i < job->row1; i++) {
+            const float *yi = y + i * h;
+            float *oi = o + i * h;
+            const float gi = g[i];
+            for (int64_t c = 0; c < h; c++) {
+                float v = yi[c] > 0.0f ? gi * w[c] : 0.0f;
+                oi[c] = v;
+                cs[c] += v;
+                wg[c] += yi[c] * gi;
+            }
+        }
+    } else {
+        const uint16_t *g = job->grad, *w = job->w, *y = job->y;
+        uint16_t *o = job->out;
+        float wf[h];
+        for (int64_t c = 0; c < h; c++) wf[c] = bf16_to_f32(w[c]);
+        for (int64_t i = job->row0; i < job->row1; i++) {
+            const uint16_t *yi = y + i * h;
+            uint16_t *oi = o + i * h;
+            const float gi = bf16_to_f32(g[i]);
+            for (int64_t c = 0; c < h; c++) {
+                float yc = bf16_to_f32(yi[c]);
+                uint16_t v = yc > 0.0f ? f32_to_bf16(gi * wf[c]) : (uint16_t)0;
+                oi[c] = v;
+                cs[c] += bf16_to_f32(v);
+                wg[c] += yc * gi;
+            }
+        }
+    }
+}
+
+static void *relu_thread(void *job) { relu_rows(job); return NULL; }
+static void *outer_thread(void *job) { outer_rows(job); return NULL; }
+
+/* Runs fn over row blocks; returns the number of partial rows written to colsum/wgrad. */
+static int launch(void *(*fn)(void *), job_t base, int64_t n, int threads) {
+    if (threads > MAX_THREADS) threads = MAX_THREADS;
+    if (threads > n / MIN_ROWS_PER_THREAD) threads = (int)(n / MIN_ROWS_PER_THREAD);
+    if (threads < 1) threads = 1;
+    job_t jobs[MAX_THREADS];
+    pthread_t ids[MAX_THREADS];
+    int started[MAX_THREADS] = {0};
+    for (int t = 0; t < threads; t++) {
+        jobs[t] = base;
+        jobs[t].row0 = n * t / threads;
+        jobs[t].row1 = n * (t + 1) / threads;
+        jobs[t].colsum = base.colsum + (int64_t)t * base.h;
+        jobs[t].wgrad = base.wgrad ? base.wgrad + (int64_t)t * base.h : NULL;
+    }
+    for (int t = 1; t < threads; t++) started[t] = pthread_create(&ids[t], NULL, fn, &jobs[t]) == 0;
+    fn(&jobs[0]);
+    for (int t = 1; t < threads; t++) {
+        if (started[t]) pthread_join(ids[t], NULL);
+        else fn(&jobs[t]); /* no thread to be had: do its rows here */
+    }
+    return threads;
+}
+
+/* out = grad where y > 0, else 0 (out may be grad); colsum rows += column sums of out. */
+int relu_backward_colsum(int dtype, const void *grad, const void *y, void *out, float *colsum,
+                         int64_t n, int64_t h, int threads) {
+    job_t base = {dtype, grad, NULL, y, out, colsum, NULL, 0, 0, h};
+    return launch(relu_thread, base, n, threads);
+}
+
+/* out[i, c] = grad[i] * w[c] where y[i, c] > 0, else 0; colsum rows += column sums of out;
+ * wgrad rows += sum_i y[i, c] * grad[i]. */
+int outer_relu_backward(int dtype, const void *grad, const void *w, const void *y, void *out,
+                        float *colsum, float *wgrad, int64_t n, int64_t h, int threads) {
+    job_t base = {dtype, grad, w, y, out, colsum, wgrad, 0, 0, h};
+    return launch(outer_thread, base, n, threads);
+}
