@@ -14,7 +14,9 @@ as
 - ``ensemble fp32`` / ``ensemble bf16``: one ``CQL`` with R stacked runs, one update for all
   (what ``train.ensemble.fit_many`` does), for each ``--chunks`` value of ``run_chunk``
   (runs per forward/backward pass; the default is what ``CQL`` picks);
-- ``sequential bf16`` for reference.
+- ``sequential bf16`` for reference;
+- ``ensemble bf16, no native``: the default ensemble with the native backward kernels
+  (:mod:`train.kernels`) switched off, so torch ops do their work (what they save).
 
 Batches are synthetic and held in memory (sampling is not timed; it is a few gathers per run).
 Cases are timed round-robin, ``--updates`` updates per case per round, so load from other
@@ -29,6 +31,7 @@ fp32).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import statistics
 import time
@@ -37,6 +40,7 @@ from dataclasses import dataclass
 
 import torch
 
+from train import kernels
 from train.config import make_config
 from train.cql import CQL, Batch
 from train.runtime import tune_allocator
@@ -81,10 +85,17 @@ def config(shape: Shape, precision: str, device: str):
     )
 
 
-def ensemble(shape: Shape, precision: str, runs: int, device: str, chunk: int | None) -> Callable[[], None]:
+def ensemble(
+    shape: Shape, precision: str, runs: int, device: str, chunk: int | None, native: bool = True
+) -> Callable[[], None]:
     model = CQL(config(shape, precision, device), OBS, ACT, TASKS, runs, list(range(runs)), run_chunk=chunk)
     batch = make_batch(shape, runs, device)
-    return lambda: model.update(batch) and None
+
+    def step() -> None:
+        with contextlib.nullcontext() if native else kernels.disabled():
+            model.update(batch)
+
+    return step
 
 
 def sequential(shape: Shape, precision: str, runs: int, device: str) -> Callable[[], None]:
@@ -125,6 +136,8 @@ def run_device(device: str, args: argparse.Namespace) -> None:
             label = "default" if chunk is None else str(chunk)
             cases[f"ensemble {precision} chunk={label}"] = ensemble(shape, precision, runs, device, chunk)
     cases["sequential bf16"] = sequential(shape, "bf16", runs, device)
+    if device == "cpu" and kernels.available():
+        cases["ensemble bf16, no native"] = ensemble(shape, "bf16", runs, device, None, native=False)
     default = CQL(config(shape, "fp32", device), OBS, ACT, TASKS, runs, run_chunk=None)
     kernel = "per-member fused matmuls" if default.per_member else "one bmm per layer"
     print(f"\n[{device}] shape {args.shape}: R={runs} runs, batch {TASKS}x{shape.per_task} rows, "
@@ -133,6 +146,7 @@ def run_device(device: str, args: argparse.Namespace) -> None:
           f"thread(s), {kernel}; {args.rounds} rounds x {args.updates} update(s) per case")  # fmt: skip
     times = round_robin(cases, args.rounds, args.updates, device)
     base = runs * args.updates / statistics.median(times["sequential fp32"])
+    print(f"native backward kernels: {kernels.available()}")
     print(f"{'case':28} {'run-upd/s':>10} {'best':>8} {'vs seq fp32':>12}")
     for name, ts in times.items():
         rate = runs * args.updates / statistics.median(ts)

@@ -14,6 +14,7 @@ callers use the torch equivalents; results are the same up to float summation or
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import functools
 import hashlib
@@ -23,6 +24,7 @@ import shutil
 import subprocess
 import tempfile
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
 
 import torch
@@ -90,9 +92,23 @@ def library() -> ctypes.CDLL | None:
     return lib
 
 
+_enabled = True
+
+
+@contextlib.contextmanager
+def disabled() -> Iterator[None]:
+    """Within the block, :func:`available` is False (callers use torch ops), e.g. to compare."""
+    global _enabled
+    previous, _enabled = _enabled, False
+    try:
+        yield
+    finally:
+        _enabled = previous
+
+
 def available() -> bool:
-    """Whether the native kernels are built and loaded."""
-    return library() is not None
+    """Whether the native kernels are built, loaded and not :func:`disabled`."""
+    return _enabled and library() is not None
 
 
 def supports(*tensors: Tensor) -> bool:

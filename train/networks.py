@@ -113,10 +113,12 @@ class _MemberMLP(torch.autograd.Function):
         n = len(saved) // 2
         inputs, transposed, need = saved[:n], saved[n:], ctx.needs_input_grad
         grads: list[Tensor | None] = [None] * (1 + 2 * n)
-        g, bias_grad = grad.contiguous(), None  # dL/d(pre-activation) of layer i, its column sums
+        g = grad.contiguous()  # dL/d(pre-activation) of layer i
+        bias_grad: Tensor | None = None  # its column sums, when a kernel made them
         for i in reversed(range(n)):
             h, w_t = inputs[i], transposed[i]
-            below, below_bias = None, None  # the same two for layer i - 1
+            below: Tensor | None = None  # the same two for layer i - 1
+            below_bias: Tensor | None = None
             if i > 0 and g.shape[1] == 1 and kernels.supports(g, w_t, h):
                 below, below_bias, weight_grad = kernels.outer_relu_backward(g.view(-1), w_t.view(-1), h)
                 if need[1 + 2 * i]:
@@ -134,6 +136,8 @@ class _MemberMLP(torch.autograd.Function):
                     grads[0] = g.mm(w_t)
             if need[2 + 2 * i]:
                 grads[2 + 2 * i] = (g.sum(0) if bias_grad is None else bias_grad).to(w_t.dtype)
+            if below is None:  # layer 0 is done
+                break
             g, bias_grad = below, below_bias
         return tuple(grads)
 

@@ -103,3 +103,11 @@ def test_built_library_is_cached_by_source_and_cpu(monkeypatch, tmp_path):
     finally:
         monkeypatch.undo()
         kernels.library.cache_clear()
+
+
+@native
+def test_disabled_switches_the_kernels_off_for_a_block():
+    with kernels.disabled():
+        assert not kernels.available()
+        assert not kernels.supports(torch.ones(2, 2))
+    assert kernels.available()
