@@ -153,10 +153,11 @@ def outer_relu_backward(grad: Tensor, w: Tensor, y: Tensor) -> tuple[Tensor, Ten
     partial = torch.zeros(2, _threads(), h, dtype=torch.float32)
     lib = library()
     assert lib is not None and supports(grad, w, y) and grad.shape == (n,) and w.shape == (h,)
+    w32 = w.float().contiguous()  # h values: the kernel reads the weights in float32
     used = lib.outer_relu_backward(
         _DTYPES[y.dtype],
         grad.data_ptr(),
-        w.data_ptr(),
+        w32.data_ptr(),
         y.data_ptr(),
         out.data_ptr(),
         partial[0].data_ptr(),

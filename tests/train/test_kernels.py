@@ -35,11 +35,12 @@ def test_relu_backward_colsum_matches_torch(gen, monkeypatch, dtype, threads, in
     grad = torch.randn(n, h, generator=gen).to(dtype)
     y = torch.relu(torch.randn(n, h, generator=gen)).to(dtype)
     want = torch.ops.aten.threshold_backward(grad, y, 0)
-    got, colsum = kernels.relu_backward_colsum(grad.clone() if in_place else grad, y)
     if in_place:
         buffer = grad.clone()
         got, colsum = kernels.relu_backward_colsum(buffer, y, out=buffer)
         assert got.data_ptr() == buffer.data_ptr()
+    else:
+        got, colsum = kernels.relu_backward_colsum(grad, y)
     assert torch.equal(got, want)  # a mask copies values exactly
     torch.testing.assert_close(colsum, want.float().sum(0), rtol=1e-5, atol=1e-3)
     assert colsum.dtype == torch.float32

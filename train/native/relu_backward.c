@@ -31,7 +31,7 @@ static inline uint16_t f32_to_bf16(float f) {
 typedef struct {
     int dtype;
     const void *grad; /* relu: (n, h) incoming gradient; outer: (n,) */
-    const void *w;    /* outer: (h,) weights of the one-output layer */
+    const float *w;   /* outer: (h,) weights of the one-output layer, as float32 */
     const void *y;    /* (n, h) ReLU outputs */
     void *out;        /* (n, h) result; relu: may be grad itself */
     float *colsum;    /* (h,) partial column sums of out */
@@ -74,7 +74,7 @@ static void outer_rows(const job_t *job) {
     float *cs = job->colsum, *wg = job->wgrad;
     if (job->dtype == F32) {
         const float *g = job->grad, *w = job->w, *y = job->y;
-        float *o = job->out;
+        float *o = job->out;  /* float32 */
         for (int64_t i = job->row0; i < job->row1; i++) {
             const float *yi = y + i * h;
             float *oi = o + i * h;
@@ -87,17 +87,16 @@ static void outer_rows(const job_t *job) {
             }
         }
     } else {
-        const uint16_t *g = job->grad, *w = job->w, *y = job->y;
+        const uint16_t *g = job->grad, *y = job->y;
+        const float *w = job->w;
         uint16_t *o = job->out;
-        float wf[h];
-        for (int64_t c = 0; c < h; c++) wf[c] = bf16_to_f32(w[c]);
         for (int64_t i = job->row0; i < job->row1; i++) {
             const uint16_t *yi = y + i * h;
             uint16_t *oi = o + i * h;
             const float gi = bf16_to_f32(g[i]);
             for (int64_t c = 0; c < h; c++) {
                 float yc = bf16_to_f32(yi[c]);
-                uint16_t v = yc > 0.0f ? f32_to_bf16(gi * wf[c]) : (uint16_t)0;
+                uint16_t v = yc > 0.0f ? f32_to_bf16(gi * w[c]) : (uint16_t)0;
                 oi[c] = v;
                 cs[c] += bf16_to_f32(v);
                 wg[c] += yc * gi;
@@ -140,9 +139,9 @@ int relu_backward_colsum(int dtype, const void *grad, const void *y, void *out, 
     return launch(relu_thread, base, n, threads);
 }
 
-/* out[i, c] = grad[i] * w[c] where y[i, c] > 0, else 0; colsum rows += column sums of out;
+/* out[i, c] = grad[i] * w[c] (w float32) where y[i, c] > 0, else 0; colsum rows += column sums of out;
  * wgrad rows += sum_i y[i, c] * grad[i]. */
-int outer_relu_backward(int dtype, const void *grad, const void *w, const void *y, void *out,
+int outer_relu_backward(int dtype, const void *grad, const float *w, const void *y, void *out,
                         float *colsum, float *wgrad, int64_t n, int64_t h, int threads) {
     job_t base = {dtype, grad, w, y, out, colsum, wgrad, 0, 0, h};
     return launch(outer_thread, base, n, threads);
