@@ -197,7 +197,8 @@ class CQL:
         run_threads: CPU threads that work on different run chunks at the same time, each with
             ``torch.get_num_threads() // run_threads`` threads of its own (same result: runs are
             independent). Default: on CPU with several runs, one per torch thread (small layers
-            scale better across runs than across the cores of one matmul); 1 elsewhere.
+            scale better across runs than across the cores of one matmul); 1 elsewhere. Chunks
+            left over after whole rounds of threads run last, each with all threads.
         per_member: run every member (run x twin) as its own chain of matmuls instead of one
             ``bmm`` per layer over all of them (default: see ``run_chunk``).
     """
@@ -414,7 +415,11 @@ class CQL:
         if self._pool is None:
             parts = [self._backward(batch, runs) for runs in chunks]
         else:
-            parts = list(self._pool.map(lambda runs: self._backward(batch, runs), chunks))
+            # Chunks that would leave threads idle at the end (5 chunks on 2 threads: the 5th)
+            # run afterwards on this thread, with every core inside its matmuls instead.
+            pooled = len(chunks) - len(chunks) % self.run_threads
+            parts = list(self._pool.map(lambda runs: self._backward(batch, runs), chunks[:pooled]))
+            parts += [self._backward(batch, runs) for runs in chunks[pooled:]]
         self.optimizer.step()
         with torch.no_grad():
             torch._foreach_lerp_(

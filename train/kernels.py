@@ -33,6 +33,8 @@ from torch import Tensor
 SOURCE = Path(__file__).with_name("native") / "relu_backward.c"
 _DTYPES = {torch.float32: 0, torch.bfloat16: 1}
 _P, _I64, _INT = ctypes.c_void_p, ctypes.c_int64, ctypes.c_int
+XTG_MAX_INPUTS = 64  # above this, x.T @ m is better left to a matmul
+MAX_WIDTH = 1 << 14  # the xtg kernel keeps one row of h floats on its stack
 
 
 def cache_dir() -> Path:
@@ -88,7 +90,8 @@ def library() -> ctypes.CDLL | None:
         return None
     lib.relu_backward_colsum.argtypes = [_INT, _P, _P, _P, _P, _I64, _I64, _INT]
     lib.outer_relu_backward.argtypes = [_INT, _P, _P, _P, _P, _P, _P, _I64, _I64, _INT]
-    lib.relu_backward_colsum.restype = lib.outer_relu_backward.restype = _INT
+    lib.relu_backward_xtg.argtypes = [_INT, _P, _P, _P, _P, _P, _I64, _I64, _I64, _INT]
+    lib.relu_backward_colsum.restype = lib.outer_relu_backward.restype = lib.relu_backward_xtg.restype = _INT
     return lib
 
 
@@ -139,6 +142,35 @@ def relu_backward_colsum(grad: Tensor, y: Tensor, out: Tensor | None = None) -> 
         _DTYPES[y.dtype], grad.data_ptr(), y.data_ptr(), out.data_ptr(), partial.data_ptr(), n, h, partial.shape[0]
     )
     return out, partial[:used].sum(0)
+
+
+def relu_backward_xtg(grad: Tensor, y: Tensor, x: Tensor) -> tuple[Tensor, Tensor]:
+    """For a first layer ``y = relu(x @ w + b)`` with few inputs (x (n, k), k <= ``XTG_MAX_INPUTS``):
+
+    with ``m`` = ``grad`` masked by ``y > 0`` (grad, y (n, h)), returns the column sums of m
+    (the bias gradient, float32) and ``x.T @ m`` (k, h) (the weight gradient, float32), in one
+    pass that never stores m. For when nobody needs the gradient of x itself.
+    """
+    n, h = y.shape
+    k = x.shape[1]
+    partial_sums = torch.zeros(_threads(), h, dtype=torch.float32)
+    partial_xtg = torch.zeros(_threads(), k, h, dtype=torch.float32)
+    lib = library()
+    assert lib is not None and supports(grad, y, x) and grad.shape == y.shape and x.shape[0] == n
+    assert 0 < k <= XTG_MAX_INPUTS and h <= MAX_WIDTH
+    used = lib.relu_backward_xtg(
+        _DTYPES[y.dtype],
+        grad.data_ptr(),
+        y.data_ptr(),
+        x.data_ptr(),
+        partial_sums.data_ptr(),
+        partial_xtg.data_ptr(),
+        n,
+        h,
+        k,
+        partial_sums.shape[0],
+    )
+    return partial_sums[:used].sum(0), partial_xtg[:used].sum(0)
 
 
 def outer_relu_backward(grad: Tensor, w: Tensor, y: Tensor) -> tuple[Tensor, Tensor, Tensor]:

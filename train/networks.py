@@ -112,34 +112,45 @@ class _MemberMLP(torch.autograd.Function):
         saved = ctx.saved_tensors
         n = len(saved) // 2
         inputs, transposed, need = saved[:n], saved[n:], ctx.needs_input_grad
-        grads: list[Tensor | None] = [None] * (1 + 2 * n)
+        grads: list[Tensor | None] = [None] * (1 + 2 * n)  # x, w_0, b_0, w_1, ...
+        dtype = transposed[0].dtype
         g = grad.contiguous()  # dL/d(pre-activation) of layer i
         bias_grad: Tensor | None = None  # its column sums, when a kernel made them
         for i in reversed(range(n)):
-            h, w_t = inputs[i], transposed[i]
-            below: Tensor | None = None  # the same two for layer i - 1
-            below_bias: Tensor | None = None
-            if i > 0 and g.shape[1] == 1 and kernels.supports(g, w_t, h):
-                below, below_bias, weight_grad = kernels.outer_relu_backward(g.view(-1), w_t.view(-1), h)
-                if need[1 + 2 * i]:
-                    grads[1 + 2 * i] = weight_grad.to(w_t.dtype).view(-1, 1)
-            else:
-                if need[1 + 2 * i]:
-                    grads[1 + 2 * i] = h.t().mm(g)
-                if i > 0:
-                    below = g.mm(w_t)
-                    if kernels.supports(below, h):
-                        below, below_bias = kernels.relu_backward_colsum(below, h, out=below)
-                    else:
-                        below = torch.ops.aten.threshold_backward(below, h, 0)
-                elif need[0]:
-                    grads[0] = g.mm(w_t)
+            h, w_t = inputs[i], transposed[i]  # layer i's input, and its weight transposed
             if need[2 + 2 * i]:
-                grads[2 + 2 * i] = (g.sum(0) if bias_grad is None else bias_grad).to(w_t.dtype)
-            if below is None:  # layer 0 is done
+                grads[2 + 2 * i] = (g.sum(0) if bias_grad is None else bias_grad).to(dtype)
+            if i == 0:
+                if need[1]:
+                    grads[1] = h.t().mm(g)
+                if need[0]:
+                    grads[0] = g.mm(w_t)
                 break
-            g, bias_grad = below, below_bias
+            # h is layer i - 1's ReLU output: find g and bias_grad for layer i - 1
+            if g.shape[1] == 1 and kernels.supports(g, w_t, h):
+                g, bias_grad, weight_grad = kernels.outer_relu_backward(g.view(-1), w_t.view(-1), h)
+                if need[1 + 2 * i]:
+                    grads[1 + 2 * i] = weight_grad.to(dtype).view(-1, 1)
+                continue
+            if need[1 + 2 * i]:
+                grads[1 + 2 * i] = h.t().mm(g)
+            upstream = g.mm(w_t)
+            if i == 1 and not need[0] and _small_input(inputs[0], h):
+                # layer 0's gradients in the same pass as its mask; its own g is never stored
+                bias_0, weight_0 = kernels.relu_backward_xtg(upstream, h, inputs[0])
+                grads[1] = weight_0.to(dtype) if need[1] else None
+                grads[2] = bias_0.to(dtype) if need[2] else None
+                break
+            if kernels.supports(upstream, h):
+                g, bias_grad = kernels.relu_backward_colsum(upstream, h, out=upstream)
+            else:
+                g, bias_grad = torch.ops.aten.threshold_backward(upstream, h, 0), None
         return tuple(grads)
+
+
+def _small_input(x: Tensor, h: Tensor) -> bool:
+    """Whether layer 0's weight gradient goes to :func:`kernels.relu_backward_xtg`."""
+    return x.shape[1] <= kernels.XTG_MAX_INPUTS and h.shape[1] <= kernels.MAX_WIDTH and kernels.supports(x, h)
 
 
 def mlp(x: Tensor, layers: Sequence[tuple[Tensor, Tensor]]) -> Tensor:

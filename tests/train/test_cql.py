@@ -166,12 +166,14 @@ def plain_mlp(x: torch.Tensor, layers: list[tuple[torch.Tensor, torch.Tensor]]) 
     return x
 
 
+@pytest.mark.parametrize("input_grad", [True, False])
 @pytest.mark.parametrize("native", [True, False])
 @pytest.mark.parametrize("sizes", [(9, 24, 37, 1), (16, 24, 3), (5, 1)], ids=["critic", "actor", "one-layer"])
-def test_member_mlp_matches_plain_autograd(gen, monkeypatch, native, sizes):
+def test_member_mlp_matches_plain_autograd(gen, monkeypatch, native, sizes, input_grad):
     """:func:`mlp` (fused forward, written-out backward, native kernels or their torch
     equivalents) gives plain autograd's outputs and gradients: equal in fp32, and in bf16 at
-    least as close to the fp32 values as plain bf16 autograd is."""
+    least as close to the fp32 values as plain bf16 autograd is. Without an input gradient
+    (the critic's training pass) the first layer's gradients come from a different kernel."""
     if native and not kernels.available():
         pytest.skip("native kernels not built here")
     monkeypatch.setattr("train.kernels.available", lambda: native)
@@ -182,11 +184,12 @@ def test_member_mlp_matches_plain_autograd(gen, monkeypatch, native, sizes):
     probe = torch.linspace(-1, 1, sizes[-1])
 
     def run(dtype: torch.dtype, written_out: bool) -> list[torch.Tensor]:
-        x, *params = (t.clone().requires_grad_(True) for t in (x0, *params0))
+        x = x0.clone().requires_grad_(input_grad)
+        params = [t.clone().requires_grad_(True) for t in params0]
         layers = [(w.to(dtype), b.to(dtype)) for w, b in zip(params[0::2], params[1::2], strict=True)]
         y = mlp(x, layers) if written_out else plain_mlp(x.to(dtype), layers)
         (y.float() * probe).sum().backward()
-        return [y.float(), x.grad, *(p.grad for p in params)]
+        return [y.float(), *([x.grad] if input_grad else []), *(p.grad for p in params)]
 
     if len(sizes) > 2:  # the ReLU masks are exercised
         first = x0 @ params0[0] + params0[1]

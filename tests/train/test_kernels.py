@@ -63,6 +63,22 @@ def test_outer_relu_backward_matches_torch(gen, monkeypatch, dtype, threads):
 
 
 @native
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("threads", [1, 3])
+def test_relu_backward_xtg_matches_torch(gen, monkeypatch, dtype, threads):
+    monkeypatch.setattr(kernels, "_threads", lambda: threads)
+    n, h, k = 7001, 37, 9
+    grad = torch.randn(n, h, generator=gen).to(dtype)
+    y = torch.relu(torch.randn(n, h, generator=gen)).to(dtype)
+    x = torch.randn(n, k, generator=gen).to(dtype)
+    masked = torch.ops.aten.threshold_backward(grad, y, 0).float()
+    colsum, xtg = kernels.relu_backward_xtg(grad, y, x)
+    assert xtg.shape == (k, h) and xtg.dtype == colsum.dtype == torch.float32
+    torch.testing.assert_close(colsum, masked.sum(0), rtol=1e-5, atol=1e-3)
+    torch.testing.assert_close(xtg, x.float().t() @ masked, rtol=1e-4, atol=1e-3)
+
+
+@native
 def test_kernels_reject_tensors_they_cannot_take(gen):
     y = torch.relu(torch.randn(10, 4, generator=gen))
     assert kernels.supports(y, y)

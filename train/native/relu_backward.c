@@ -35,8 +35,9 @@ typedef struct {
     const void *y;    /* (n, h) ReLU outputs */
     void *out;        /* (n, h) result; relu: may be grad itself */
     float *colsum;    /* (h,) partial column sums of out */
-    float *wgrad;     /* outer: (h,) partial sums of y[i, c] * grad[i] */
-    int64_t row0, row1, h;
+    float *wgrad;     /* outer: (h,) partial sums of y[i, c] * grad[i]; xtg: (k, h) partial x.T @ out */
+    const void *x;    /* xtg: (n, k) inputs of the layer below */
+    int64_t row0, row1, h, k;
 } job_t;
 
 static void relu_rows(const job_t *job) {
@@ -105,7 +106,31 @@ static void outer_rows(const job_t *job) {
     }
 }
 
+/* The mask of relu_rows without storing it: colsum += masked grad, wgrad (k, h) += x.T @ masked grad. */
+static void xtg_rows(const job_t *job) {
+    const int64_t h = job->h, k = job->k;
+    float *cs = job->colsum, *acc = job->wgrad;
+    float v[h];
+    for (int64_t i = job->row0; i < job->row1; i++) {
+        if (job->dtype == F32) {
+            const float *gi = (const float *)job->grad + i * h, *yi = (const float *)job->y + i * h;
+            for (int64_t c = 0; c < h; c++) v[c] = yi[c] > 0.0f ? gi[c] : 0.0f;
+        } else {
+            const uint16_t *gi = (const uint16_t *)job->grad + i * h, *yi = (const uint16_t *)job->y + i * h;
+            for (int64_t c = 0; c < h; c++) v[c] = bf16_to_f32(yi[c]) > 0.0f ? bf16_to_f32(gi[c]) : 0.0f;
+        }
+        for (int64_t c = 0; c < h; c++) cs[c] += v[c];
+        for (int64_t j = 0; j < k; j++) {
+            const float xj = job->dtype == F32 ? ((const float *)job->x)[i * k + j]
+                                               : bf16_to_f32(((const uint16_t *)job->x)[i * k + j]);
+            float *aj = acc + j * h;
+            for (int64_t c = 0; c < h; c++) aj[c] += xj * v[c];
+        }
+    }
+}
+
 static void *relu_thread(void *job) { relu_rows(job); return NULL; }
+static void *xtg_thread(void *job) { xtg_rows(job); return NULL; }
 static void *outer_thread(void *job) { outer_rows(job); return NULL; }
 
 /* Runs fn over row blocks; returns the number of partial rows written to colsum/wgrad. */
@@ -121,7 +146,7 @@ static int launch(void *(*fn)(void *), job_t base, int64_t n, int threads) {
         jobs[t].row0 = n * t / threads;
         jobs[t].row1 = n * (t + 1) / threads;
         jobs[t].colsum = base.colsum + (int64_t)t * base.h;
-        jobs[t].wgrad = base.wgrad ? base.wgrad + (int64_t)t * base.h : NULL;
+        jobs[t].wgrad = base.wgrad ? base.wgrad + (int64_t)t * base.h * (base.k > 0 ? base.k : 1) : NULL;
     }
     for (int t = 1; t < threads; t++) started[t] = pthread_create(&ids[t], NULL, fn, &jobs[t]) == 0;
     fn(&jobs[0]);
@@ -135,14 +160,22 @@ static int launch(void *(*fn)(void *), job_t base, int64_t n, int threads) {
 /* out = grad where y > 0, else 0 (out may be grad); colsum rows += column sums of out. */
 int relu_backward_colsum(int dtype, const void *grad, const void *y, void *out, float *colsum,
                          int64_t n, int64_t h, int threads) {
-    job_t base = {dtype, grad, NULL, y, out, colsum, NULL, 0, 0, h};
+    job_t base = {dtype, grad, NULL, y, out, colsum, NULL, NULL, 0, 0, h, 0};
     return launch(relu_thread, base, n, threads);
+}
+
+/* For the layer above a small-input first layer: with m = grad where y > 0, else 0 (not stored),
+ * colsum rows += column sums of m and xtg rows (k, h each) += x.T @ m, x (n, k). */
+int relu_backward_xtg(int dtype, const void *grad, const void *y, const void *x, float *colsum, float *xtg,
+                      int64_t n, int64_t h, int64_t k, int threads) {
+    job_t base = {dtype, grad, NULL, y, NULL, colsum, xtg, x, 0, 0, h, k};
+    return launch(xtg_thread, base, n, threads);
 }
 
 /* out[i, c] = grad[i] * w[c] (w float32) where y[i, c] > 0, else 0; colsum rows += column sums of out;
  * wgrad rows += sum_i y[i, c] * grad[i]. */
 int outer_relu_backward(int dtype, const void *grad, const float *w, const void *y, void *out,
                         float *colsum, float *wgrad, int64_t n, int64_t h, int threads) {
-    job_t base = {dtype, grad, w, y, out, colsum, wgrad, 0, 0, h};
+    job_t base = {dtype, grad, w, y, out, colsum, wgrad, NULL, 0, 0, h, 0};
     return launch(outer_thread, base, n, threads);
 }
