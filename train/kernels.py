@@ -88,9 +88,9 @@ def library() -> ctypes.CDLL | None:
             stacklevel=2,
         )
         return None
-    lib.relu_backward_colsum.argtypes = [_INT, _P, _P, _P, _P, _I64, _I64, _INT]
-    lib.outer_relu_backward.argtypes = [_INT, _P, _P, _P, _P, _P, _P, _I64, _I64, _INT]
-    lib.relu_backward_xtg.argtypes = [_INT, _P, _P, _P, _P, _P, _I64, _I64, _I64, _INT]
+    lib.relu_backward_colsum.argtypes = [_INT, _P, _P, _P, _P, _I64, _I64, _I64, _INT]
+    lib.outer_relu_backward.argtypes = [_INT, _P, _P, _P, _P, _P, _P, _I64, _I64, _I64, _INT]
+    lib.relu_backward_xtg.argtypes = [_INT, _P, _P, _P, _P, _P, _I64, _I64, _I64, _I64, _INT]
     lib.relu_backward_colsum.restype = lib.outer_relu_backward.restype = lib.relu_backward_xtg.restype = _INT
     return lib
 
@@ -128,20 +128,34 @@ def _threads() -> int:
     return max(1, torch.get_num_threads())
 
 
+def _layout(y: Tensor) -> tuple[int, int, int]:
+    """(groups, rows per group, width) of an (n, h) or stacked (G, N, h) activation."""
+    if y.dim() == 2:
+        return 1, y.shape[0], y.shape[1]
+    groups, rows, width = y.shape
+    return groups, rows, width
+
+
+def _squeeze(t: Tensor, stacked: bool) -> Tensor:
+    return t if stacked else t[0]
+
+
 def relu_backward_colsum(grad: Tensor, y: Tensor, out: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """``grad`` masked by ``y > 0`` (y: the ReLU's output), and its column sums (float32).
 
-    ``grad`` and ``y`` are (n, h), contiguous, same dtype; ``out`` may be ``grad`` (in place).
+    ``grad`` and ``y`` are (n, h), or (G, N, h) for a stack of G networks (sums per network:
+    (G, h)); contiguous, same dtype. ``out`` may be ``grad`` (in place).
     """
-    n, h = y.shape
+    groups, rows, h = _layout(y)
     out = torch.empty_like(grad) if out is None else out
-    partial = torch.zeros(_threads(), h, dtype=torch.float32)
+    partial = torch.zeros(_threads(), groups, h, dtype=torch.float32)
     lib = library()
     assert lib is not None and supports(grad, y, out) and grad.shape == y.shape == out.shape
     used = lib.relu_backward_colsum(
-        _DTYPES[y.dtype], grad.data_ptr(), y.data_ptr(), out.data_ptr(), partial.data_ptr(), n, h, partial.shape[0]
-    )
-    return out, partial[:used].sum(0)
+        _DTYPES[y.dtype], grad.data_ptr(), y.data_ptr(), out.data_ptr(), partial.data_ptr(),
+        groups * rows, h, rows, partial.shape[0],
+    )  # fmt: skip
+    return out, _squeeze(partial[:used].sum(0), y.dim() == 3)
 
 
 def relu_backward_xtg(grad: Tensor, y: Tensor, x: Tensor) -> tuple[Tensor, Tensor]:
@@ -149,28 +163,22 @@ def relu_backward_xtg(grad: Tensor, y: Tensor, x: Tensor) -> tuple[Tensor, Tenso
 
     with ``m`` = ``grad`` masked by ``y > 0`` (grad, y (n, h)), returns the column sums of m
     (the bias gradient, float32) and ``x.T @ m`` (k, h) (the weight gradient, float32), in one
-    pass that never stores m. For when nobody needs the gradient of x itself.
+    pass that never stores m. For when nobody needs the gradient of x itself. Stacked inputs
+    (G, N, ...) give (G, h) and (G, k, h).
     """
-    n, h = y.shape
-    k = x.shape[1]
-    partial_sums = torch.zeros(_threads(), h, dtype=torch.float32)
-    partial_xtg = torch.zeros(_threads(), k, h, dtype=torch.float32)
+    groups, rows, h = _layout(y)
+    k = x.shape[-1]
+    partial_sums = torch.zeros(_threads(), groups, h, dtype=torch.float32)
+    partial_xtg = torch.zeros(_threads(), groups, k, h, dtype=torch.float32)
     lib = library()
-    assert lib is not None and supports(grad, y, x) and grad.shape == y.shape and x.shape[0] == n
+    assert lib is not None and supports(grad, y, x) and grad.shape == y.shape and x.shape[:-1] == y.shape[:-1]
     assert 0 < k <= XTG_MAX_INPUTS and h <= MAX_WIDTH
     used = lib.relu_backward_xtg(
-        _DTYPES[y.dtype],
-        grad.data_ptr(),
-        y.data_ptr(),
-        x.data_ptr(),
-        partial_sums.data_ptr(),
-        partial_xtg.data_ptr(),
-        n,
-        h,
-        k,
-        partial_sums.shape[0],
-    )
-    return partial_sums[:used].sum(0), partial_xtg[:used].sum(0)
+        _DTYPES[y.dtype], grad.data_ptr(), y.data_ptr(), x.data_ptr(), partial_sums.data_ptr(),
+        partial_xtg.data_ptr(), groups * rows, h, k, rows, partial_sums.shape[0],
+    )  # fmt: skip
+    stacked = y.dim() == 3
+    return _squeeze(partial_sums[:used].sum(0), stacked), _squeeze(partial_xtg[:used].sum(0), stacked)
 
 
 def outer_relu_backward(grad: Tensor, w: Tensor, y: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -178,25 +186,18 @@ def outer_relu_backward(grad: Tensor, w: Tensor, y: Tensor) -> tuple[Tensor, Ten
 
     returns the gradient at the ReLU's input, ``outer(grad, w)`` masked by ``y > 0`` (n, h),
     its column sums (the ReLU layer's bias gradient, float32), and ``y.T @ grad`` (the
-    weight gradient, float32).
+    weight gradient, float32). Stacked: y (G, N, h), w (G, h), grad (G, N); sums (G, h).
     """
-    n, h = y.shape
+    groups, rows, h = _layout(y)
     out = torch.empty_like(y)
-    partial = torch.zeros(2, _threads(), h, dtype=torch.float32)
+    partial = torch.zeros(2, _threads(), groups, h, dtype=torch.float32)
     lib = library()
-    assert lib is not None and supports(grad, w, y) and grad.shape == (n,) and w.shape == (h,)
-    w32 = w.float().contiguous()  # h values: the kernel reads the weights in float32
+    assert lib is not None and supports(grad, w, y) and grad.shape == y.shape[:-1] and w.shape == (*y.shape[:-2], h)
+    w32 = w.float().contiguous()  # groups x h values: the kernel reads the weights in float32
     used = lib.outer_relu_backward(
-        _DTYPES[y.dtype],
-        grad.data_ptr(),
-        w32.data_ptr(),
-        y.data_ptr(),
-        out.data_ptr(),
-        partial[0].data_ptr(),
-        partial[1].data_ptr(),
-        n,
-        h,
-        partial.shape[1],
-    )
+        _DTYPES[y.dtype], grad.data_ptr(), w32.data_ptr(), y.data_ptr(), out.data_ptr(),
+        partial[0].data_ptr(), partial[1].data_ptr(), groups * rows, h, rows, partial.shape[1],
+    )  # fmt: skip
     sums = partial[:, :used].sum(1)
-    return out, sums[0], sums[1]
+    stacked = y.dim() == 3
+    return out, _squeeze(sums[0], stacked), _squeeze(sums[1], stacked)

@@ -163,6 +163,103 @@ def mlp(x: Tensor, layers: Sequence[tuple[Tensor, Tensor]]) -> Tensor:
     return _MemberMLP.apply(x.to(dtype).contiguous(), *params)
 
 
+class _StackedLayers(torch.autograd.Function):
+    """M stacked ReLU MLPs, one ``bmm`` per layer over all of them, backward written out (CPU).
+
+    The bmm counterpart of :class:`_MemberMLP`: the ReLU masks, bias sums and one-output layers
+    of the backward pass go through the native kernels with one row group per network.
+    ``relu_input``: the input is a pre-activation and a ReLU comes first (the critic's first
+    layer is computed outside, split into an action part, the input, and a state part,
+    ``row_bias`` (M, B, in), shared by each of B groups of N / B consecutive rows and added
+    before that ReLU).
+    Inputs: ``x (M, N, in), row_bias or None, relu_input, w_0 (M, in, out), b_0 (M, out), w_1, ...``.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, x: Tensor, row_bias: Tensor | None, relu_input: bool, *params: Tensor) -> Tensor:  # noqa: D102
+        n = len(params) // 2
+        h = x
+        if row_bias is not None:
+            m, groups, width = row_bias.shape
+            h = torch.add(x.view(m, groups, -1, width), row_bias.unsqueeze(2)).view(x.shape)
+        if relu_input:
+            h = F.relu_(h) if h is not x else torch.relu(h)
+        hidden = [h]
+        for i in range(n):
+            z = torch.baddbmm(params[2 * i + 1].unsqueeze(1), hidden[-1], params[2 * i])
+            hidden.append(F.relu_(z) if i < n - 1 else z)
+        ctx.relu_input, ctx.groups = relu_input, None if row_bias is None else row_bias.shape[1]
+        ctx.save_for_backward(*hidden[:-1], *params[0::2])
+        return hidden[-1]
+
+    @staticmethod
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, ...]:  # noqa: D102
+        saved = ctx.saved_tensors
+        n = len(saved) // 2
+        inputs, weights, need = saved[:n], saved[n:], ctx.needs_input_grad
+        grads: list[Tensor | None] = [None] * (3 + 2 * n)  # x, row_bias, relu_input, w_0, b_0, w_1, ...
+        dtype = weights[0].dtype
+        g = grad.contiguous()  # dL/d(pre-activation) of layer i, (M, N, out_i)
+        bias_grad: Tensor | None = None  # its sums over rows (M, out_i), when a kernel made them
+        for i in reversed(range(n)):
+            h, w = inputs[i], weights[i]  # layer i's input (M, N, in_i), weights (M, in_i, out_i)
+            if need[4 + 2 * i]:
+                grads[4 + 2 * i] = (g.sum(1) if bias_grad is None else bias_grad).to(dtype)
+            if need[3 + 2 * i]:
+                if i > 0 and g.shape[-1] == 1 and kernels.supports(g, w, h):
+                    pass  # the outer-product kernel below makes it
+                else:
+                    grads[3 + 2 * i] = torch.bmm(h.transpose(1, 2), g)
+            if i == 0 and not (ctx.relu_input and (need[0] or need[1])):
+                if need[0]:
+                    grads[0] = torch.bmm(g, w.transpose(1, 2))
+                break
+            # h is a ReLU output: find g (and bias_grad) at its pre-activation
+            if i > 0 and g.shape[-1] == 1 and kernels.supports(g, w, h):
+                g, bias_grad, weight_grad = kernels.outer_relu_backward(g[..., 0], w[..., 0], h)
+                if need[3 + 2 * i]:
+                    grads[3 + 2 * i] = weight_grad.to(dtype).unsqueeze(-1)
+                continue
+            upstream = torch.bmm(g, w.transpose(1, 2))
+            if i > 0:
+                if kernels.supports(upstream, h):
+                    g, bias_grad = kernels.relu_backward_colsum(upstream, h, out=upstream)
+                else:
+                    g, bias_grad = torch.ops.aten.threshold_backward(upstream, h, 0), None
+                continue
+            # the input's pre-activation; with a row bias, its gradient is the sum over each row group
+            m, rows, width = h.shape
+            groups = ctx.groups or 1
+            if kernels.supports(upstream, h):
+                shape = (m * groups, rows // groups, width)
+                g, sums = kernels.relu_backward_colsum(upstream.view(shape), h.view(shape), out=upstream.view(shape))
+                g, sums = g.view(h.shape), sums.view(m, groups, width)
+            else:
+                g = torch.ops.aten.threshold_backward(upstream, h, 0)
+                sums = g.view(m, groups, -1, width).sum(2)
+            grads[0] = g if need[0] else None
+            grads[1] = sums.to(dtype) if need[1] else None
+        return tuple(grads)
+
+
+def stacked_mlp(
+    h: Tensor,
+    layers: Sequence[tuple[Tensor, Tensor]],
+    relu_input: bool = False,
+    row_bias: Tensor | None = None,
+) -> Tensor:
+    """Stacked layers (w (R, K, in, out), b (R, K, out)) on h (R*K, N, in) as :class:`_StackedLayers`,
+    in the weights' dtype; ReLU between layers (and first, with ``relu_input``, after adding
+    ``row_bias`` (R*K, B, in) to each of B groups of rows), none at the end."""
+    dtype = layers[0][0].dtype
+    params = []
+    for w, b in layers:
+        m = w.shape[0] * w.shape[1]
+        params += [w.reshape(m, *w.shape[2:]), b.reshape(m, -1).to(dtype)]
+    bias = None if row_bias is None else row_bias.to(dtype).contiguous()
+    return _StackedLayers.apply(h.to(dtype).contiguous(), bias, relu_input, *params)
+
+
 def run_layers(
     h: Tensor, layers: Sequence[tuple[Tensor, Tensor]], per_member: bool | None = None
 ) -> Tensor:
@@ -177,6 +274,8 @@ def run_layers(
     if per_member:
         flat = [(w.reshape(-1, *w.shape[2:]), b.reshape(-1, b.shape[-1])) for w, b in layers]
         return torch.stack([mlp(x, [(w[j], b[j]) for w, b in flat]) for j, x in enumerate(h.unbind(0))])
+    if h.device.type == "cpu":
+        return stacked_mlp(h, layers)
     for i, (w, b) in enumerate(layers):
         m = w.shape[0] * w.shape[1]
         h = torch.bmm(h, w.reshape(m, *w.shape[2:]))
@@ -206,6 +305,9 @@ def critic_values(
     flat = actions.reshape(runs, 1, rows * per_row, -1).expand(runs, k, -1, -1)
     w1a = w1[:, :, dx:].reshape(m, -1, w1.shape[-1])
     action_part = torch.bmm(flat.reshape(m, rows * per_row, -1), w1a)
+    if x.device.type == "cpu" and len(layers) > 1:
+        out = stacked_mlp(action_part, layers[1:], relu_input=True, row_bias=state_part)
+        return out.view(runs, k, rows, per_row)
     hidden = action_part.view(m, rows, per_row, -1) + state_part.unsqueeze(2)  # (R*K, B, S, H)
     if len(layers) == 1:
         return hidden.view(runs, k, rows, per_row)

@@ -22,7 +22,7 @@ from train.cql import (
     squashed_sample,
     td_target,
 )
-from train.networks import critic_values, mlp
+from train.networks import critic_values, mlp, stacked_mlp
 
 R, K, B, S = 2, 2, 5, 7
 OBS, ACT, TASKS = 3, 2, 3
@@ -207,6 +207,67 @@ def test_member_mlp_matches_plain_autograd(gen, monkeypatch, native, sizes, inpu
         assert our_error <= 1.25 * plain_error + 1e-3
 
 
+@pytest.mark.parametrize("first", ["linear", "relu", "relu+row_bias"])
+@pytest.mark.parametrize("input_grad", [True, False])
+@pytest.mark.parametrize("native", [True, False])
+@pytest.mark.parametrize("sizes", [(6, 24, 37, 1), (7, 24, 3)], ids=["critic", "actor"])
+def test_stacked_mlp_matches_plain_autograd(gen, monkeypatch, native, sizes, input_grad, first):
+    """:func:`stacked_mlp` (one bmm per layer, written-out backward) gives plain autograd's
+    outputs and gradients for every network of the stack: equal in fp32, and in bf16 at least as
+    close to fp32 as plain bf16 autograd is. ``first``: what comes before the first layer
+    (nothing; a ReLU; a per-row-group bias, the critic's state part, then a ReLU)."""
+    relu_input = first != "linear"
+    if native and not kernels.available():
+        pytest.skip("native kernels not built here")
+    monkeypatch.setattr("train.kernels.available", lambda: native)
+    runs, members, rows, groups = 3, 2, 150, 30
+    x0 = torch.randn(runs * members, rows, sizes[0], generator=gen)
+    row_bias0 = torch.randn(runs * members, groups, sizes[0], generator=gen) if first == "relu+row_bias" else None
+    params0 = []
+    for i, o in zip(sizes[:-1], sizes[1:], strict=True):
+        params0 += [
+            torch.randn(runs, members, i, o, generator=gen) * 0.4,
+            torch.randn(runs, members, o, generator=gen) * 0.3,
+        ]
+    probe = torch.linspace(-0.5, 1, rows * sizes[-1]).view(rows, sizes[-1])  # no zero sum: b's gradient
+
+    def plain(
+        x: torch.Tensor, bias: torch.Tensor | None, layers: list[tuple[torch.Tensor, torch.Tensor]]
+    ) -> torch.Tensor:
+        if bias is not None:
+            x = (x.view(runs * members, groups, -1, x.shape[-1]) + bias.unsqueeze(2)).view(x.shape)
+        h = torch.relu(x) if relu_input else x
+        for i, (w, b) in enumerate(layers):
+            h = torch.baddbmm(b.reshape(runs * members, 1, -1), h, w.reshape(runs * members, *w.shape[2:]))
+            h = torch.relu(h) if i < len(layers) - 1 else h
+        return h
+
+    def run(dtype: torch.dtype, written_out: bool) -> list[torch.Tensor]:
+        x = x0.clone().requires_grad_(input_grad)
+        bias = None if row_bias0 is None else row_bias0.clone().requires_grad_(True)
+        params = [t.clone().requires_grad_(True) for t in params0]
+        layers = [(w.to(dtype), b.to(dtype)) for w, b in zip(params[0::2], params[1::2], strict=True)]
+        if written_out:
+            y = stacked_mlp(x, layers, relu_input, bias)
+        else:
+            y = plain(x.to(dtype), None if bias is None else bias.to(dtype), layers)
+        (y.float() * probe).sum().backward()
+        inputs = [x.grad] if input_grad else []
+        return [y.float(), *inputs, *([] if bias is None else [bias.grad]), *(p.grad for p in params)]
+
+    reference = run(torch.float32, written_out=False)
+    for got, want in zip(run(torch.float32, written_out=True), reference, strict=True):
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+
+    def errors(values: list[torch.Tensor]) -> list[float]:
+        return [((v - r).norm() / r.norm()).item() for v, r in zip(values, reference, strict=True)]
+
+    ours, plain_errors = errors(run(torch.bfloat16, True)), errors(run(torch.bfloat16, False))
+    for our_error, plain_error in zip(ours, plain_errors, strict=True):
+        assert our_error < 0.2, (ours, plain_errors)  # bf16 itself is this coarse here (plain: ~0.1)
+        assert our_error <= 1.25 * plain_error + 1e-3
+
+
 def test_member_mlp_skips_gradients_nobody_needs(gen):
     """Frozen weights (the actor's view of the critic) get no gradient; inputs still do."""
     x = torch.randn(50, 8, generator=gen, requires_grad=True)
@@ -329,9 +390,7 @@ def test_run_state_dict_continues_like_the_ensemble(gen):
     want = single.update(Batch(**{n: getattr(batch, n)[1:2] for n in Batch.__dataclass_fields__}))
     torch.testing.assert_close(got["q_loss"][1:2], want["q_loss"], rtol=1e-5, atol=1e-6)
     obs, task = batch.obs[1:2], batch.task[1:2]
-    torch.testing.assert_close(
-        stacked.act(batch.obs, batch.task)[1:2], single.act(obs, task), rtol=1e-3, atol=1e-3
-    )
+    torch.testing.assert_close(stacked.act(batch.obs, batch.task)[1:2], single.act(obs, task), rtol=1e-3, atol=1e-3)
 
 
 def test_state_dict_round_trip_is_exact(gen, tmp_path):

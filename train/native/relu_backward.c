@@ -2,9 +2,14 @@
  *
  * Each kernel makes one pass over an (n, h) activation and does what would otherwise take
  * two or three memory-bound passes: the ReLU mask, the bias gradient (a column sum) and, for a
- * layer with one output, the outer product and the weight gradient. Column sums are
- * accumulated in float32, one partial row per thread (colsum[t * h + c]); the caller adds them.
- * Rows are split over `threads` POSIX threads. Built and loaded by train/kernels.py.
+ * layer with one output, the outer product and the weight gradient.
+ *
+ * Rows come in groups of `group_rows` consecutive rows, one group per network of a stack
+ * (n = groups * group_rows; one group for a single network). Sums are kept per group, in
+ * float32, and per thread: the caller passes zeroed buffers of `threads` partial blocks
+ * (colsum: groups x h floats per block; wgrad: groups x h, or groups x k x h for xtg) and adds
+ * the blocks that the returned thread count filled. Rows are split over POSIX threads.
+ * Built and loaded by train/kernels.py.
  */
 #include <math.h>
 #include <pthread.h>
@@ -30,37 +35,31 @@ static inline uint16_t f32_to_bf16(float f) {
 
 typedef struct {
     int dtype;
-    const void *grad; /* relu: (n, h) incoming gradient; outer: (n,) */
-    const float *w;   /* outer: (h,) weights of the one-output layer, as float32 */
+    const void *grad; /* relu, xtg: (n, h) incoming gradient; outer: (n,) */
+    const float *w;   /* outer: (groups, h) weights of the one-output layers, as float32 */
     const void *y;    /* (n, h) ReLU outputs */
-    void *out;        /* (n, h) result; relu: may be grad itself */
-    float *colsum;    /* (h,) partial column sums of out */
-    float *wgrad;     /* outer: (h,) partial sums of y[i, c] * grad[i]; xtg: (k, h) partial x.T @ out */
+    void *out;        /* relu, outer: (n, h) result; relu: may be grad itself */
     const void *x;    /* xtg: (n, k) inputs of the layer below */
-    int64_t row0, row1, h, k;
+    float *colsum;    /* this thread's (groups, h) column sums of the masked gradient */
+    float *wgrad;     /* outer: (groups, h) sums of y[i, c] * grad[i]; xtg: (groups, k, h) x.T @ masked */
+    int64_t row0, row1, h, k, group_rows;
 } job_t;
 
 static void relu_rows(const job_t *job) {
     const int64_t h = job->h;
-    float *cs = job->colsum;
-    if (job->dtype == F32) {
-        const float *g = job->grad, *y = job->y;
-        float *o = job->out;
-        for (int64_t i = job->row0; i < job->row1; i++) {
-            const float *gi = g + i * h, *yi = y + i * h;
-            float *oi = o + i * h;
+    for (int64_t i = job->row0; i < job->row1; i++) {
+        float *cs = job->colsum + (i / job->group_rows) * h;
+        if (job->dtype == F32) {
+            const float *gi = (const float *)job->grad + i * h, *yi = (const float *)job->y + i * h;
+            float *oi = (float *)job->out + i * h;
             for (int64_t c = 0; c < h; c++) {
                 float v = yi[c] > 0.0f ? gi[c] : 0.0f;
                 oi[c] = v;
                 cs[c] += v;
             }
-        }
-    } else {
-        const uint16_t *g = job->grad, *y = job->y;
-        uint16_t *o = job->out;
-        for (int64_t i = job->row0; i < job->row1; i++) {
-            const uint16_t *gi = g + i * h, *yi = y + i * h;
-            uint16_t *oi = o + i * h;
+        } else {
+            const uint16_t *gi = (const uint16_t *)job->grad + i * h, *yi = (const uint16_t *)job->y + i * h;
+            uint16_t *oi = (uint16_t *)job->out + i * h;
             for (int64_t c = 0; c < h; c++) {
                 uint16_t v = bf16_to_f32(yi[c]) > 0.0f ? gi[c] : (uint16_t)0;
                 oi[c] = v;
@@ -72,29 +71,24 @@ static void relu_rows(const job_t *job) {
 
 static void outer_rows(const job_t *job) {
     const int64_t h = job->h;
-    float *cs = job->colsum, *wg = job->wgrad;
-    if (job->dtype == F32) {
-        const float *g = job->grad, *w = job->w, *y = job->y;
-        float *o = job->out;  /* float32 */
-        for (int64_t i = job->row0; i < job->row1; i++) {
-            const float *yi = y + i * h;
-            float *oi = o + i * h;
-            const float gi = g[i];
+    for (int64_t i = job->row0; i < job->row1; i++) {
+        const int64_t group = i / job->group_rows;
+        float *cs = job->colsum + group * h, *wg = job->wgrad + group * h;
+        const float *w = job->w + group * h;
+        if (job->dtype == F32) {
+            const float *yi = (const float *)job->y + i * h;
+            float *oi = (float *)job->out + i * h;
+            const float gi = ((const float *)job->grad)[i];
             for (int64_t c = 0; c < h; c++) {
                 float v = yi[c] > 0.0f ? gi * w[c] : 0.0f;
                 oi[c] = v;
                 cs[c] += v;
                 wg[c] += yi[c] * gi;
             }
-        }
-    } else {
-        const uint16_t *g = job->grad, *y = job->y;
-        const float *w = job->w;
-        uint16_t *o = job->out;
-        for (int64_t i = job->row0; i < job->row1; i++) {
-            const uint16_t *yi = y + i * h;
-            uint16_t *oi = o + i * h;
-            const float gi = bf16_to_f32(g[i]);
+        } else {
+            const uint16_t *yi = (const uint16_t *)job->y + i * h;
+            uint16_t *oi = (uint16_t *)job->out + i * h;
+            const float gi = bf16_to_f32(((const uint16_t *)job->grad)[i]);
             for (int64_t c = 0; c < h; c++) {
                 float yc = bf16_to_f32(yi[c]);
                 uint16_t v = yc > 0.0f ? f32_to_bf16(gi * w[c]) : (uint16_t)0;
@@ -106,12 +100,13 @@ static void outer_rows(const job_t *job) {
     }
 }
 
-/* The mask of relu_rows without storing it: colsum += masked grad, wgrad (k, h) += x.T @ masked grad. */
+/* The mask of relu_rows without storing it: colsum += masked grad, wgrad (k, h) += x.T @ masked. */
 static void xtg_rows(const job_t *job) {
     const int64_t h = job->h, k = job->k;
-    float *cs = job->colsum, *acc = job->wgrad;
     float v[h];
     for (int64_t i = job->row0; i < job->row1; i++) {
+        const int64_t group = i / job->group_rows;
+        float *cs = job->colsum + group * h, *acc = job->wgrad + group * k * h;
         if (job->dtype == F32) {
             const float *gi = (const float *)job->grad + i * h, *yi = (const float *)job->y + i * h;
             for (int64_t c = 0; c < h; c++) v[c] = yi[c] > 0.0f ? gi[c] : 0.0f;
@@ -130,11 +125,13 @@ static void xtg_rows(const job_t *job) {
 }
 
 static void *relu_thread(void *job) { relu_rows(job); return NULL; }
-static void *xtg_thread(void *job) { xtg_rows(job); return NULL; }
 static void *outer_thread(void *job) { outer_rows(job); return NULL; }
+static void *xtg_thread(void *job) { xtg_rows(job); return NULL; }
 
-/* Runs fn over row blocks; returns the number of partial rows written to colsum/wgrad. */
-static int launch(void *(*fn)(void *), job_t base, int64_t n, int threads) {
+/* Runs fn over row blocks, one per thread; returns the number of partial blocks filled.
+ * colsum_block / wgrad_block: floats per thread block of each buffer. */
+static int launch(void *(*fn)(void *), job_t base, int64_t n, int threads, int64_t colsum_block,
+                  int64_t wgrad_block) {
     if (threads > MAX_THREADS) threads = MAX_THREADS;
     if (threads > n / MIN_ROWS_PER_THREAD) threads = (int)(n / MIN_ROWS_PER_THREAD);
     if (threads < 1) threads = 1;
@@ -145,8 +142,8 @@ static int launch(void *(*fn)(void *), job_t base, int64_t n, int threads) {
         jobs[t] = base;
         jobs[t].row0 = n * t / threads;
         jobs[t].row1 = n * (t + 1) / threads;
-        jobs[t].colsum = base.colsum + (int64_t)t * base.h;
-        jobs[t].wgrad = base.wgrad ? base.wgrad + (int64_t)t * base.h * (base.k > 0 ? base.k : 1) : NULL;
+        jobs[t].colsum = base.colsum + t * colsum_block;
+        jobs[t].wgrad = base.wgrad ? base.wgrad + t * wgrad_block : NULL;
     }
     for (int t = 1; t < threads; t++) started[t] = pthread_create(&ids[t], NULL, fn, &jobs[t]) == 0;
     fn(&jobs[0]);
@@ -157,25 +154,25 @@ static int launch(void *(*fn)(void *), job_t base, int64_t n, int threads) {
     return threads;
 }
 
-/* out = grad where y > 0, else 0 (out may be grad); colsum rows += column sums of out. */
+/* out = grad where y > 0, else 0 (out may be grad); colsum += per-group column sums of out. */
 int relu_backward_colsum(int dtype, const void *grad, const void *y, void *out, float *colsum,
-                         int64_t n, int64_t h, int threads) {
-    job_t base = {dtype, grad, NULL, y, out, colsum, NULL, NULL, 0, 0, h, 0};
-    return launch(relu_thread, base, n, threads);
+                         int64_t n, int64_t h, int64_t group_rows, int threads) {
+    job_t base = {dtype, grad, NULL, y, out, NULL, colsum, NULL, 0, 0, h, 0, group_rows};
+    return launch(relu_thread, base, n, threads, (n / group_rows) * h, 0);
 }
 
-/* For the layer above a small-input first layer: with m = grad where y > 0, else 0 (not stored),
- * colsum rows += column sums of m and xtg rows (k, h each) += x.T @ m, x (n, k). */
-int relu_backward_xtg(int dtype, const void *grad, const void *y, const void *x, float *colsum, float *xtg,
-                      int64_t n, int64_t h, int64_t k, int threads) {
-    job_t base = {dtype, grad, NULL, y, NULL, colsum, xtg, x, 0, 0, h, k};
-    return launch(xtg_thread, base, n, threads);
-}
-
-/* out[i, c] = grad[i] * w[c] (w float32) where y[i, c] > 0, else 0; colsum rows += column sums of out;
- * wgrad rows += sum_i y[i, c] * grad[i]. */
+/* out[i, c] = grad[i] * w[group(i), c] where y[i, c] > 0, else 0; colsum += per-group column
+ * sums of out; wgrad[group(i), c] += y[i, c] * grad[i]. */
 int outer_relu_backward(int dtype, const void *grad, const float *w, const void *y, void *out,
-                        float *colsum, float *wgrad, int64_t n, int64_t h, int threads) {
-    job_t base = {dtype, grad, w, y, out, colsum, wgrad, NULL, 0, 0, h, 0};
-    return launch(outer_thread, base, n, threads);
+                        float *colsum, float *wgrad, int64_t n, int64_t h, int64_t group_rows, int threads) {
+    job_t base = {dtype, grad, w, y, out, NULL, colsum, wgrad, 0, 0, h, 0, group_rows};
+    return launch(outer_thread, base, n, threads, (n / group_rows) * h, (n / group_rows) * h);
+}
+
+/* With m = grad where y > 0, else 0 (not stored): colsum += per-group column sums of m and
+ * xtg[group] (k, h) += x[rows of group].T @ m[rows of group], x (n, k). */
+int relu_backward_xtg(int dtype, const void *grad, const void *y, const void *x, float *colsum, float *xtg,
+                      int64_t n, int64_t h, int64_t k, int64_t group_rows, int threads) {
+    job_t base = {dtype, grad, NULL, y, NULL, x, colsum, xtg, 0, 0, h, k, group_rows};
+    return launch(xtg_thread, base, n, threads, (n / group_rows) * h, (n / group_rows) * k * h);
 }
