@@ -54,13 +54,18 @@ def _cpu_signature() -> str:
 
 
 def _compile(compiler: str, source: bytes, target: Path) -> None:
-    """Compile ``source`` into the shared library ``target``, atomically (no half-written file)."""
+    """Compile ``source`` into the shared library ``target``, atomically (no half-written file):
+    with OpenMP where the compiler has it (the kernels then share torch's thread pool), else
+    with plain POSIX threads."""
     target.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
         src, lib = Path(tmp) / "kernels.c", Path(tmp) / target.name
         src.write_bytes(source)
-        cmd = [compiler, "-O3", "-march=native", "-shared", "-fPIC", "-o", str(lib), str(src), "-lpthread", "-lm"]
-        subprocess.run(cmd, check=True, capture_output=True, timeout=120)
+        base = [compiler, "-O3", "-march=native", "-shared", "-fPIC", "-o", str(lib), str(src)]
+        try:
+            subprocess.run([*base, "-fopenmp", "-lpthread", "-lm"], check=True, capture_output=True, timeout=120)
+        except subprocess.CalledProcessError:
+            subprocess.run([*base, "-lpthread", "-lm"], check=True, capture_output=True, timeout=120)
         os.replace(lib, target)
 
 

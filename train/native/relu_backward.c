@@ -8,7 +8,7 @@
  * (n = groups * group_rows; one group for a single network). Sums are kept per group, in
  * float32, and per thread: the caller passes zeroed buffers of `threads` partial blocks
  * (colsum: groups x h floats per block; wgrad: groups x h, or groups x k x h for xtg) and adds
- * the blocks that the returned thread count filled. Rows are split over POSIX threads.
+ * the blocks that the returned thread count filled. Rows are split over threads (see launch).
  * Built and loaded by train/kernels.py.
  */
 #include <math.h>
@@ -129,15 +129,15 @@ static void *outer_thread(void *job) { outer_rows(job); return NULL; }
 static void *xtg_thread(void *job) { xtg_rows(job); return NULL; }
 
 /* Runs fn over row blocks, one per thread; returns the number of partial blocks filled.
- * colsum_block / wgrad_block: floats per thread block of each buffer. */
+ * colsum_block / wgrad_block: floats per thread block of each buffer. Built with OpenMP, the
+ * threads come from the process's OpenMP pool (torch's, when torch loaded libgomp first), so
+ * they do not compete with its idle workers; without it, from pthread_create. */
 static int launch(void *(*fn)(void *), job_t base, int64_t n, int threads, int64_t colsum_block,
                   int64_t wgrad_block) {
     if (threads > MAX_THREADS) threads = MAX_THREADS;
     if (threads > n / MIN_ROWS_PER_THREAD) threads = (int)(n / MIN_ROWS_PER_THREAD);
     if (threads < 1) threads = 1;
     job_t jobs[MAX_THREADS];
-    pthread_t ids[MAX_THREADS];
-    int started[MAX_THREADS] = {0};
     for (int t = 0; t < threads; t++) {
         jobs[t] = base;
         jobs[t].row0 = n * t / threads;
@@ -145,12 +145,23 @@ static int launch(void *(*fn)(void *), job_t base, int64_t n, int threads, int64
         jobs[t].colsum = base.colsum + t * colsum_block;
         jobs[t].wgrad = base.wgrad ? base.wgrad + t * wgrad_block : NULL;
     }
+    if (threads == 1) {
+        fn(&jobs[0]);
+        return 1;
+    }
+#ifdef _OPENMP
+#pragma omp parallel for num_threads(threads) schedule(static, 1)
+    for (int t = 0; t < threads; t++) fn(&jobs[t]);
+#else
+    pthread_t ids[MAX_THREADS];
+    int started[MAX_THREADS] = {0};
     for (int t = 1; t < threads; t++) started[t] = pthread_create(&ids[t], NULL, fn, &jobs[t]) == 0;
     fn(&jobs[0]);
     for (int t = 1; t < threads; t++) {
         if (started[t]) pthread_join(ids[t], NULL);
         else fn(&jobs[t]); /* no thread to be had: do its rows here */
     }
+#endif
     return threads;
 }
 
