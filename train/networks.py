@@ -5,7 +5,8 @@ for twin critics). Two ways to apply a stack, the same numbers:
 
 - one ``bmm`` per layer over all R * K members (GPUs, and small layers on CPU, where per-call
   overhead dominates), the critic's first layer split into a state part computed once per row
-  and an action part per sampled action;
+  and an action part per sampled action; on CPU the layers after it are one
+  :func:`stacked_mlp` with the same native backward kernels;
 - per member, one :func:`mlp` (large activations on CPU): a oneDNN matmul per layer with the
   bias and ReLU fused into it where oneDNN is available, and a backward pass whose
   elementwise work runs as native kernels (:mod:`train.kernels`).
@@ -92,8 +93,9 @@ class _MemberMLP(torch.autograd.Function):
     ``h.T @ g`` and the input gradient ``g @ w.T`` are matmuls; the ReLU mask and the next
     layer's bias gradient are one pass of a native kernel (:mod:`train.kernels`) over that
     input gradient, in place; a one-output layer (the critic's) needs no matmul at all: its
-    outer product, mask, bias sum and weight gradient are one kernel pass. Without the
-    kernels, the same steps run as torch ops.
+    outer product, mask, bias sum and weight gradient are one kernel pass; and when nobody needs
+    the input's gradient, a narrow first layer's gradients come out of the second layer's mask
+    pass. Without the kernels, the same steps run as torch ops.
     Inputs: ``x, w_0, b_0, w_1, b_1, ...`` (x (N, in), w_i (in_i, out_i), b_i (out_i,)).
     """
 

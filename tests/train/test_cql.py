@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import sys
+from collections.abc import Callable
 
 import pytest
 import torch
@@ -159,6 +160,24 @@ def test_critic_values_match_per_row_mlp(gen, per_member):
                     assert got[r, k, b, j].item() == pytest.approx(h.item(), rel=1e-4, abs=1e-4)
 
 
+def assert_matches_plain_autograd(
+    run: Callable[[torch.dtype, bool], list[torch.Tensor]], bf16_bound: float
+) -> None:
+    """``run(dtype, written_out)`` -> outputs and gradients. Written-out equals plain autograd in
+    fp32; in bf16 it is at least as close to plain fp32 as plain bf16 is (and under ``bf16_bound``)."""
+    reference = run(torch.float32, False)
+    for got, want in zip(run(torch.float32, True), reference, strict=True):
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+
+    def errors(values: list[torch.Tensor]) -> list[float]:
+        return [((v - r).norm() / r.norm()).item() for v, r in zip(values, reference, strict=True)]
+
+    ours, plain = errors(run(torch.bfloat16, True)), errors(run(torch.bfloat16, False))
+    for our_error, plain_error in zip(ours, plain, strict=True):
+        assert our_error < bf16_bound, (ours, plain)
+        assert our_error <= 1.25 * plain_error + 1e-3
+
+
 def plain_mlp(x: torch.Tensor, layers: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
     for i, (w, b) in enumerate(layers):
         x = x @ w + b
@@ -194,17 +213,7 @@ def test_member_mlp_matches_plain_autograd(gen, monkeypatch, native, sizes, inpu
     if len(sizes) > 2:  # the ReLU masks are exercised
         first = x0 @ params0[0] + params0[1]
         assert (first < 0).any() and (first > 0).any()
-    reference = run(torch.float32, written_out=False)
-    for got, want in zip(run(torch.float32, written_out=True), reference, strict=True):
-        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
-
-    def errors(values: list[torch.Tensor]) -> list[float]:
-        return [((v - r).norm() / r.norm()).item() for v, r in zip(values, reference, strict=True)]
-
-    ours, plain = errors(run(torch.bfloat16, True)), errors(run(torch.bfloat16, False))
-    for our_error, plain_error in zip(ours, plain, strict=True):
-        assert our_error < 0.1, (ours, plain)
-        assert our_error <= 1.25 * plain_error + 1e-3
+    assert_matches_plain_autograd(run, bf16_bound=0.1)
 
 
 @pytest.mark.parametrize("first", ["linear", "relu", "relu+row_bias"])
@@ -255,17 +264,7 @@ def test_stacked_mlp_matches_plain_autograd(gen, monkeypatch, native, sizes, inp
         inputs = [x.grad] if input_grad else []
         return [y.float(), *inputs, *([] if bias is None else [bias.grad]), *(p.grad for p in params)]
 
-    reference = run(torch.float32, written_out=False)
-    for got, want in zip(run(torch.float32, written_out=True), reference, strict=True):
-        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
-
-    def errors(values: list[torch.Tensor]) -> list[float]:
-        return [((v - r).norm() / r.norm()).item() for v, r in zip(values, reference, strict=True)]
-
-    ours, plain_errors = errors(run(torch.bfloat16, True)), errors(run(torch.bfloat16, False))
-    for our_error, plain_error in zip(ours, plain_errors, strict=True):
-        assert our_error < 0.2, (ours, plain_errors)  # bf16 itself is this coarse here (plain: ~0.1)
-        assert our_error <= 1.25 * plain_error + 1e-3
+    assert_matches_plain_autograd(run, bf16_bound=0.2)  # bf16 itself is this coarse here (plain: ~0.1)
 
 
 def test_member_mlp_skips_gradients_nobody_needs(gen):
