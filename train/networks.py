@@ -244,6 +244,11 @@ class _StackedLayers(torch.autograd.Function):
         return tuple(grads)
 
 
+def _written_out(t: Tensor) -> bool:
+    """Whether the bmm path runs as :func:`stacked_mlp` (CPU) or as plain autograd ops (CUDA)."""
+    return t.device.type == "cpu"
+
+
 def stacked_mlp(
     h: Tensor,
     layers: Sequence[tuple[Tensor, Tensor]],
@@ -276,7 +281,7 @@ def run_layers(
     if per_member:
         flat = [(w.reshape(-1, *w.shape[2:]), b.reshape(-1, b.shape[-1])) for w, b in layers]
         return torch.stack([mlp(x, [(w[j], b[j]) for w, b in flat]) for j, x in enumerate(h.unbind(0))])
-    if h.device.type == "cpu":
+    if _written_out(h):
         return stacked_mlp(h, layers)
     for i, (w, b) in enumerate(layers):
         m = w.shape[0] * w.shape[1]
@@ -307,7 +312,7 @@ def critic_values(
     flat = actions.reshape(runs, 1, rows * per_row, -1).expand(runs, k, -1, -1)
     w1a = w1[:, :, dx:].reshape(m, -1, w1.shape[-1])
     action_part = torch.bmm(flat.reshape(m, rows * per_row, -1), w1a)
-    if x.device.type == "cpu" and len(layers) > 1:
+    if _written_out(x) and len(layers) > 1:
         out = stacked_mlp(action_part, layers[1:], relu_input=True, row_bias=state_part)
         return out.view(runs, k, rows, per_row)
     hidden = action_part.view(m, rows, per_row, -1) + state_part.unsqueeze(2)  # (R*K, B, S, H)

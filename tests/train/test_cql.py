@@ -292,6 +292,25 @@ def test_run_threads_do_not_change_the_update(gen):
         torch.testing.assert_close(mine, theirs, rtol=1e-6, atol=1e-6)
 
 
+def test_plain_autograd_bmm_path_gives_the_written_out_updates(gen, monkeypatch):
+    """The bmm path as plain autograd ops (what CUDA runs) trains like the CPU's written-out
+    stacked functions: the GPU code stays covered by CPU tests."""
+    cfg = small_config(cql_lagrange=True)
+    written = CQL(cfg, OBS, ACT, TASKS, n_runs=3, seeds=[0, 1, 2], per_member=False)
+    plain = CQL(cfg, OBS, ACT, TASKS, n_runs=3, seeds=[0, 1, 2], per_member=False)
+    for _ in range(3):
+        batch = random_batch(gen, 3, 12)
+        want = written.update(batch)
+        with monkeypatch.context() as patch:
+            patch.setattr("train.networks._written_out", lambda t: False)
+            got = plain.update(batch)
+        for key in want:
+            torch.testing.assert_close(got[key], want[key], rtol=1e-5, atol=1e-5)
+    for net in ("actor", "critic"):
+        for mine, theirs in zip(getattr(plain, net).parameters(), getattr(written, net).parameters(), strict=True):
+            torch.testing.assert_close(mine, theirs, rtol=1e-5, atol=1e-5)
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc mallopt")
 def test_allocator_tuning_applies_on_linux():
     from train.runtime import tune_allocator
