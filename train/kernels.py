@@ -6,10 +6,10 @@ one-output layer, an outer product and a matrix-vector product, each one full pa
 activations. The C kernels do each layer's share in one pass. They are compiled on first use
 with the system C compiler (``$CC``, else ``cc``; ``-O3 -march=native``) into
 ``$RELABEL_CACHE/kernels`` (default ``~/.cache/relabel/kernels``), keyed by the source, the
-compiler and the CPU, and loaded with ctypes.
+compiler, its flags and the CPU, and loaded with ctypes.
 
-Without a compiler, or with ``RELABEL_NATIVE_KERNELS=0``, :func:`available` is False and
-callers use the torch equivalents; results are the same up to float summation order.
+Off Linux, without a compiler, or with ``RELABEL_NATIVE_KERNELS=0``, :func:`available` is False
+and callers use the torch equivalents; results are the same up to float summation order.
 """
 
 from __future__ import annotations
@@ -33,6 +33,7 @@ from torch import Tensor
 SOURCE = Path(__file__).with_name("native") / "relu_backward.c"
 _DTYPES = {torch.float32: 0, torch.bfloat16: 1}
 _P, _I64, _INT = ctypes.c_void_p, ctypes.c_int64, ctypes.c_int
+_FLAGS = ["-O3", "-march=native", "-shared", "-fPIC"]
 XTG_MAX_INPUTS = 64  # above this, x.T @ m is better left to a matmul
 MAX_WIDTH = 1 << 14  # the xtg kernel keeps one row of h floats on its stack
 
@@ -61,7 +62,7 @@ def _compile(compiler: str, source: bytes, target: Path) -> None:
     with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
         src, lib = Path(tmp) / "kernels.c", Path(tmp) / target.name
         src.write_bytes(source)
-        base = [compiler, "-O3", "-march=native", "-shared", "-fPIC", "-o", str(lib), str(src)]
+        base = [compiler, *_FLAGS, "-o", str(lib), str(src)]
         try:
             subprocess.run([*base, "-fopenmp", "-lpthread", "-lm"], check=True, capture_output=True, timeout=120)
         except subprocess.CalledProcessError:
@@ -78,7 +79,8 @@ def library() -> ctypes.CDLL | None:
     if compiler is None:
         return None
     source = SOURCE.read_bytes()
-    key = hashlib.sha256(b"\0".join([source, compiler.encode(), _cpu_signature().encode()])).hexdigest()[:16]
+    parts = [source, compiler.encode(), " ".join(_FLAGS).encode(), _cpu_signature().encode()]
+    key = hashlib.sha256(b"\0".join(parts)).hexdigest()[:16]
     target = cache_dir() / f"relu_backward-{key}.so"
     try:
         if not target.exists():
