@@ -143,11 +143,17 @@ class _MemberMLP(torch.autograd.Function):
                 grads[1] = weight_0.to(dtype) if need[1] else None
                 grads[2] = bias_0.to(dtype) if need[2] else None
                 break
-            if kernels.supports(upstream, h):
-                g, bias_grad = kernels.relu_backward_colsum(upstream, h, out=upstream)
-            else:
-                g, bias_grad = torch.ops.aten.threshold_backward(upstream, h, 0), None
+            g, bias_grad = _through_relu(upstream, h)
         return tuple(grads)
+
+
+def _through_relu(upstream: Tensor, h: Tensor) -> tuple[Tensor, Tensor | None]:
+    """``upstream`` masked by ``h > 0`` (h: a ReLU's output, (rows, width) or (G, rows, width)) and
+    its sums over rows (float32): one native kernel pass, in place. Without the kernels, torch's
+    ``threshold_backward`` and None for the sums (the caller sums if it needs them)."""
+    if kernels.supports(upstream, h):
+        return kernels.relu_backward_colsum(upstream, h, out=upstream)
+    return torch.ops.aten.threshold_backward(upstream, h, 0), None
 
 
 def _small_input(x: Tensor, h: Tensor) -> bool:
@@ -207,12 +213,9 @@ class _StackedLayers(torch.autograd.Function):
             h, w = inputs[i], weights[i]  # layer i's input (M, N, in_i), weights (M, in_i, out_i)
             if need[4 + 2 * i]:
                 grads[4 + 2 * i] = (g.sum(1) if bias_grad is None else bias_grad).to(dtype)
-            if need[3 + 2 * i]:
-                if i > 0 and g.shape[-1] == 1 and kernels.supports(g, w, h):
-                    pass  # the outer-product kernel below makes it
-                else:
-                    grads[3 + 2 * i] = torch.bmm(h.transpose(1, 2), g)
             if i == 0 and not (ctx.relu_input and (need[0] or need[1])):
+                if need[3]:
+                    grads[3] = torch.bmm(h.transpose(1, 2), g)
                 if need[0]:
                     grads[0] = torch.bmm(g, w.transpose(1, 2))
                 break
@@ -222,25 +225,21 @@ class _StackedLayers(torch.autograd.Function):
                 if need[3 + 2 * i]:
                     grads[3 + 2 * i] = weight_grad.to(dtype).unsqueeze(-1)
                 continue
+            if need[3 + 2 * i]:
+                grads[3 + 2 * i] = torch.bmm(h.transpose(1, 2), g)
             upstream = torch.bmm(g, w.transpose(1, 2))
             if i > 0:
-                if kernels.supports(upstream, h):
-                    g, bias_grad = kernels.relu_backward_colsum(upstream, h, out=upstream)
-                else:
-                    g, bias_grad = torch.ops.aten.threshold_backward(upstream, h, 0), None
+                g, bias_grad = _through_relu(upstream, h)
                 continue
             # the input's pre-activation; with a row bias, its gradient is the sum over each row group
             m, rows, width = h.shape
             groups = ctx.groups or 1
-            if kernels.supports(upstream, h):
-                shape = (m * groups, rows // groups, width)
-                g, sums = kernels.relu_backward_colsum(upstream.view(shape), h.view(shape), out=upstream.view(shape))
-                g, sums = g.view(h.shape), sums.view(m, groups, width)
-            else:
-                g = torch.ops.aten.threshold_backward(upstream, h, 0)
-                sums = g.view(m, groups, -1, width).sum(2)
-            grads[0] = g if need[0] else None
-            grads[1] = sums.to(dtype) if need[1] else None
+            shape = (m * groups, rows // groups, width)
+            g, sums = _through_relu(upstream.view(shape), h.view(shape))
+            if sums is None:
+                sums = g.sum(1)
+            grads[0] = g.view(h.shape) if need[0] else None
+            grads[1] = sums.view(m, groups, width).to(dtype) if need[1] else None
         return tuple(grads)
 
 
