@@ -439,7 +439,7 @@ def test_critic_learns_terminal_rewards(gen):
     torch.testing.assert_close(q, batch.reward, atol=0.1, rtol=0)
 
 
-BF16_TOLERANCE = 0.02  # |Q_bf16 - Q_fp32| / (1 + |Q_fp32|) after 2000 updates (seen: 0.005)
+BF16_TOLERANCE = 0.02  # |Q_bf16 - Q_fp32| / (1 + |Q_fp32|) after 2000 updates (seen: 0.006)
 
 
 def test_bf16_tracks_fp32(gen):
