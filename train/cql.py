@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import threading
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -65,6 +66,17 @@ class Batch:
     def select(self, runs: slice) -> Batch:
         """The rows of some runs (views)."""
         return Batch(**{n: getattr(self, n)[runs] for n in Batch.__dataclass_fields__})
+
+
+@dataclass
+class RunParams:
+    """The trainable parameters of some runs (:meth:`CQL.run_params`)."""
+
+    actor: list[tuple[Tensor, Tensor]]  # (weight (R, 1, in, out), bias (R, 1, out)) per layer
+    critic: list[tuple[Tensor, Tensor]]  # (weight (R, 2, in, out), bias (R, 2, out)) per layer
+    log_alpha: Tensor  # (R,)
+    log_alpha_prime: Tensor  # (R,)
+    tensors: list[Tensor]  # all of them, in the order of CQL._trainable()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -265,6 +277,7 @@ class CQL:
             run_threads = threads if self.device.type == "cpu" else 1
         self.run_threads = max(1, min(run_threads, n_chunks))
         self._pool: ThreadPoolExecutor | None = None
+        self._grad_lock = threading.Lock()  # chunks on worker threads allocate shared grads
         if self.run_threads > 1:
             per_thread = max(1, threads // self.run_threads)
             self._pool = ThreadPoolExecutor(
@@ -328,22 +341,47 @@ class CQL:
 
     # -- training --------------------------------------------------------------------------
 
-    def losses(self, batch: Batch, runs: slice = ALL) -> tuple[Tensor, dict[str, Tensor]]:
+    def _trainable(self) -> list[Tensor]:
+        """The stacked parameters the optimiser updates, in a fixed order (see :class:`RunParams`)."""
+        return [*self.actor.parameters(), *self.critic.parameters(), self.log_alpha, self.log_alpha_prime]
+
+    def run_params(self, runs: slice = ALL, leaves: bool = False) -> RunParams:
+        """The trainable parameters of some runs: slices of the stacked parameters (gradients flow
+        into them), or with ``leaves`` detached views that are leaves of their own (gradients
+        stay the size of the runs; :meth:`_backward` copies them into place)."""
+        tensors = [p.detach()[runs].requires_grad_() if leaves else p[runs] for p in self._trainable()]
+        n_actor, n_critic = len(self.actor.weights), len(self.critic.weights)
+        actor, rest = tensors[: 2 * n_actor], tensors[2 * n_actor :]
+        critic = rest[: 2 * n_critic]
+        return RunParams(
+            actor=list(zip(actor[:n_actor], actor[n_actor:], strict=True)),
+            critic=list(zip(critic[:n_critic], critic[n_critic:], strict=True)),
+            log_alpha=rest[-2],
+            log_alpha_prime=rest[-1],
+            tensors=tensors,
+        )
+
+    def losses(
+        self, batch: Batch, runs: slice = ALL, params: RunParams | None = None
+    ) -> tuple[Tensor, dict[str, Tensor]]:
         """Summed loss (scalar, for backward) and detached per-run metrics (R,).
 
         Args:
             batch: rows of the selected runs, (R_selected, B, ...).
             runs: which runs (a slice of range(n_runs)) the batch belongs to.
+            params: those runs' :meth:`run_params` (default: slices of the stacked parameters).
         """
         cfg = self.cfg
+        if params is None:
+            params = self.run_params(runs)
         x, xn = self._states(batch.obs, batch.task), self._states(batch.next_obs, batch.task)
         normals, uniform = self._noise(batch.obs.shape[1], runs)
-        log_alpha, log_alpha_prime = self.log_alpha[runs], self.log_alpha_prime[runs]
+        log_alpha, log_alpha_prime = params.log_alpha, params.log_alpha_prime
         alpha = log_alpha.exp().detach()
         # bf16: every weight is cast once per pass here, not in every matmul call.
         dtype = self._compute_dtype()
-        actor = cast_layers(self.actor.layers(runs=runs), dtype)
-        critic = cast_layers(self.critic.layers(runs=runs), dtype)
+        actor = cast_layers(params.actor, dtype)
+        critic = cast_layers(params.critic, dtype)
         frozen_critic = [(w.detach(), b.detach()) for w, b in critic]
 
         mean, log_std = self._policy(x, runs, actor)
@@ -407,7 +445,8 @@ class CQL:
 
     def update(self, batch: Batch) -> dict[str, Tensor]:
         """One gradient step of every run on ``batch`` (R, B, ...); returns metrics (R,)."""
-        self.optimizer.zero_grad(set_to_none=True)
+        for p in self._trainable():
+            p.grad = None
         chunks = [
             slice(start, min(start + self.run_chunk, self.n_runs))
             for start in range(0, self.n_runs, self.run_chunk)
@@ -429,11 +468,28 @@ class CQL:
         return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
 
     def _backward(self, batch: Batch, runs: slice) -> dict[str, Tensor]:
-        """Losses and gradients of some runs. Runs are independent, so per-chunk backward passes
-        (in any order, or at once on several threads) add up to one summed backward: each
-        chunk's gradient is zero outside its own runs' slices of the stacked parameters."""
-        total, metrics = self.losses(batch.select(runs), runs)
+        """Losses and gradients of some runs, written into their slices of the parameters' grads.
+
+        Runs are independent, so per-chunk backward passes (in any order, or at once on several
+        threads) add up to one summed backward: a chunk's gradient is zero outside its own runs'
+        slices. The chunk works on leaf views of its slices (:meth:`run_params`), so its
+        gradients are the size of its runs, not of the whole stack (backward through a slice
+        would fill and add full-size zero tensors for every chunk), and are copied into place.
+        """
+        params = self.run_params(runs, leaves=True)
+        total, metrics = self.losses(batch.select(runs), runs, params)
         total.backward()
+        whole = range(self.n_runs)[runs] == range(self.n_runs)
+        with self._grad_lock:
+            for p, leaf in zip(self._trainable(), params.tensors, strict=True):
+                if leaf.grad is None:
+                    continue
+                if whole:
+                    p.grad = leaf.grad
+                    continue
+                if p.grad is None:
+                    p.grad = torch.zeros_like(p)
+                p.grad[runs].copy_(leaf.grad)
         return metrics
 
     # -- inference -------------------------------------------------------------------------
