@@ -34,6 +34,8 @@ SOURCE = Path(__file__).with_name("native") / "relu_backward.c"
 _DTYPES = {torch.float32: 0, torch.bfloat16: 1}
 _P, _I64, _INT = ctypes.c_void_p, ctypes.c_int64, ctypes.c_int
 _FLAGS = ["-O3", "-march=native", "-shared", "-fPIC"]
+if platform.machine().lower() in ("x86_64", "amd64"):
+    _FLAGS.insert(2, "-mprefer-vector-width=512")  # AVX-512 CPUs: gcc would pick 256-bit vectors
 XTG_MAX_INPUTS = 64  # above this, x.T @ m is better left to a matmul
 MAX_WIDTH = 1 << 14  # the xtg kernel keeps one row of h floats on its stack
 

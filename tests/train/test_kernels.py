@@ -79,6 +79,36 @@ def test_relu_backward_xtg_matches_torch(gen, monkeypatch, dtype, threads):
 
 
 @native
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("threads", [1, 3])
+def test_stacked_kernels_keep_each_networks_sums_apart(gen, monkeypatch, dtype, threads):
+    """G networks' rows in one call: sums per network, though row blocks and thread ranges end
+    mid-network (1003 rows is no multiple of the kernels' 8-row blocks) and the width spans two
+    column blocks of the kernels (300 > 256)."""
+    monkeypatch.setattr(kernels, "_threads", lambda: threads)
+    groups, n, h, k = 3, 1003, 300, 5
+    grad = torch.randn(groups, n, h, generator=gen).to(dtype)
+    y = torch.relu(torch.randn(groups, n, h, generator=gen)).to(dtype)
+    x = torch.randn(groups, n, k, generator=gen).to(dtype)
+    masked = torch.ops.aten.threshold_backward(grad, y, 0)
+
+    got, colsum = kernels.relu_backward_colsum(grad, y)
+    assert torch.equal(got, masked) and colsum.shape == (groups, h)
+    torch.testing.assert_close(colsum, masked.float().sum(1), rtol=1e-5, atol=1e-3)
+
+    sums, xtg = kernels.relu_backward_xtg(grad, y, x)
+    torch.testing.assert_close(sums, masked.float().sum(1), rtol=1e-5, atol=1e-3)
+    torch.testing.assert_close(xtg, x.float().transpose(1, 2) @ masked.float(), rtol=1e-4, atol=1e-3)
+
+    g1, w = grad[..., 0].contiguous(), torch.randn(groups, h, generator=gen).to(dtype)
+    want = torch.ops.aten.threshold_backward(g1[..., None] * w[:, None].float(), y.float(), 0).to(dtype)
+    got, colsum, weight_grad = kernels.outer_relu_backward(g1, w, y)
+    assert torch.equal(got, want)
+    torch.testing.assert_close(colsum, want.float().sum(1), rtol=1e-5, atol=1e-3)
+    torch.testing.assert_close(weight_grad, (y.float() * g1.float()[..., None]).sum(1), rtol=1e-4, atol=1e-3)
+
+
+@native
 def test_kernels_reject_tensors_they_cannot_take(gen):
     y = torch.relu(torch.randn(10, 4, generator=gen))
     assert kernels.supports(y, y)

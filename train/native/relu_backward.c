@@ -30,7 +30,21 @@ static inline uint16_t f32_to_bf16(float f) {
     uint32_t u;
     memcpy(&u, &f, sizeof u);
     uint16_t rounded = (uint16_t)((u + 0x7fffu + ((u >> 16) & 1u)) >> 16);
-    return isnan(f) ? (uint16_t)((u >> 16) | 0x40u) : rounded;
+    return (u & 0x7fffffffu) > 0x7f800000u ? (uint16_t)((u >> 16) | 0x40u) : rounded; /* NaN */
+}
+
+#if defined(__AVX512BF16__) && defined(__AVX512F__)
+#include <immintrin.h>
+#endif
+
+/* dst = src rounded to bfloat16 as f32_to_bf16 does; with AVX512-BF16, 16 at a time in hardware. */
+static void to_bf16(const float *src, uint16_t *dst, int64_t n) {
+    int64_t c = 0;
+#if defined(__AVX512BF16__) && defined(__AVX512F__)
+    for (; c + 16 <= n; c += 16)
+        _mm256_storeu_si256((__m256i *)(dst + c), (__m256i)_mm512_cvtneps_pbh(_mm512_loadu_ps(src + c)));
+#endif
+    for (; c < n; c++) dst[c] = f32_to_bf16(src[c]);
 }
 
 typedef struct {
@@ -45,57 +59,106 @@ typedef struct {
     int64_t row0, row1, h, k, group_rows;
 } job_t;
 
-static void relu_rows(const job_t *job) {
+/* Rows are taken RB at a time (never across a group's end) and columns CB at a time: the
+ * block's sums go into the float32 accumulators once per RB rows, not once per row, so the
+ * accumulators' loads and stores no longer outnumber the arithmetic. A short block's missing
+ * rows are zeros. */
+enum { RB = 8, CB = 256 };
+
+/* The end of the block of rows that starts at i: RB rows, or fewer at its group's or range's end. */
+static inline int64_t block_end(const job_t *job, int64_t i) {
+    int64_t end = (i / job->group_rows + 1) * job->group_rows;
+    if (end > job->row1) end = job->row1;
+    return end - i < RB ? end : i + RB;
+}
+
+/* v[r][c] = grad[i + r, c0 + c] where y > 0, else 0, as float32, for the block's rows (zeros
+ * after them); with job->out, the masked values are also stored there, in grad's dtype. */
+static void masked_block(const job_t *job, int64_t i, int64_t nb, int64_t c0, int64_t cw, float v[RB][CB]) {
     const int64_t h = job->h;
-    for (int64_t i = job->row0; i < job->row1; i++) {
-        float *cs = job->colsum + (i / job->group_rows) * h;
+    for (int64_t r = 0; r < nb; r++) {
+        const int64_t at = (i + r) * h + c0;
         if (job->dtype == F32) {
-            const float *gi = (const float *)job->grad + i * h, *yi = (const float *)job->y + i * h;
-            float *oi = (float *)job->out + i * h;
-            for (int64_t c = 0; c < h; c++) {
-                float v = yi[c] > 0.0f ? gi[c] : 0.0f;
-                oi[c] = v;
-                cs[c] += v;
-            }
+            const float *gi = (const float *)job->grad + at, *yi = (const float *)job->y + at;
+            for (int64_t c = 0; c < cw; c++) v[r][c] = yi[c] > 0.0f ? gi[c] : 0.0f;
+            if (job->out) memcpy((float *)job->out + at, v[r], cw * sizeof(float));
         } else {
-            const uint16_t *gi = (const uint16_t *)job->grad + i * h, *yi = (const uint16_t *)job->y + i * h;
-            uint16_t *oi = (uint16_t *)job->out + i * h;
-            for (int64_t c = 0; c < h; c++) {
-                uint16_t v = bf16_to_f32(yi[c]) > 0.0f ? gi[c] : (uint16_t)0;
-                oi[c] = v;
-                cs[c] += bf16_to_f32(v);
+            const uint16_t *gi = (const uint16_t *)job->grad + at, *yi = (const uint16_t *)job->y + at;
+            if (job->out) {
+                uint16_t *restrict oi = (uint16_t *)job->out + at;
+                for (int64_t c = 0; c < cw; c++) oi[c] = bf16_to_f32(yi[c]) > 0.0f ? gi[c] : (uint16_t)0;
+                for (int64_t c = 0; c < cw; c++) v[r][c] = bf16_to_f32(oi[c]);
+            } else {
+                for (int64_t c = 0; c < cw; c++) v[r][c] = bf16_to_f32(yi[c]) > 0.0f ? bf16_to_f32(gi[c]) : 0.0f;
             }
+        }
+    }
+    for (int64_t r = nb; r < RB; r++) memset(v[r], 0, cw * sizeof(float));
+}
+
+/* acc[c] += sum over the block's rows r of v[r][c] * s[r] (s NULL: of v[r][c]). */
+static inline void add_rows(float *acc, const float v[RB][CB], const float *s, int64_t cw) {
+    if (s == NULL) {
+        for (int64_t c = 0; c < cw; c++)
+            acc[c] += ((v[0][c] + v[1][c]) + (v[2][c] + v[3][c])) + ((v[4][c] + v[5][c]) + (v[6][c] + v[7][c]));
+        return;
+    }
+    for (int64_t c = 0; c < cw; c++)
+        acc[c] += ((v[0][c] * s[0] + v[1][c] * s[1]) + (v[2][c] * s[2] + v[3][c] * s[3])) +
+                  ((v[4][c] * s[4] + v[5][c] * s[5]) + (v[6][c] * s[6] + v[7][c] * s[7]));
+}
+
+static void relu_rows(const job_t *job) {
+    float v[RB][CB];
+    for (int64_t i = job->row0, next; i < job->row1; i = next) {
+        next = block_end(job, i);
+        float *cs = job->colsum + (i / job->group_rows) * job->h;
+        for (int64_t c0 = 0; c0 < job->h; c0 += CB) {
+            const int64_t cw = job->h - c0 < CB ? job->h - c0 : CB;
+            masked_block(job, i, next - i, c0, cw, v);
+            add_rows(cs + c0, v, NULL, cw);
         }
     }
 }
 
 static void outer_rows(const job_t *job) {
     const int64_t h = job->h;
-    for (int64_t i = job->row0; i < job->row1; i++) {
-        const int64_t group = i / job->group_rows;
+    float v[RB][CB], ys[RB][CB], g[RB];
+    for (int64_t i = job->row0, next; i < job->row1; i = next) {
+        next = block_end(job, i);
+        const int64_t group = i / job->group_rows, nb = next - i;
         float *cs = job->colsum + group * h, *wg = job->wgrad + group * h;
-        const float *w = job->w + group * h;
-        if (job->dtype == F32) {
-            const float *yi = (const float *)job->y + i * h;
-            float *oi = (float *)job->out + i * h;
-            const float gi = ((const float *)job->grad)[i];
-            for (int64_t c = 0; c < h; c++) {
-                float v = yi[c] > 0.0f ? gi * w[c] : 0.0f;
-                oi[c] = v;
-                cs[c] += v;
-                wg[c] += yi[c] * gi;
+        for (int64_t r = 0; r < RB; r++)
+            g[r] = r >= nb ? 0.0f
+                 : job->dtype == F32 ? ((const float *)job->grad)[i + r]
+                                     : bf16_to_f32(((const uint16_t *)job->grad)[i + r]);
+        for (int64_t c0 = 0; c0 < h; c0 += CB) {
+            const int64_t cw = h - c0 < CB ? h - c0 : CB;
+            const float *w = job->w + group * h + c0;
+            for (int64_t r = 0; r < nb; r++) {
+                const int64_t at = (i + r) * h + c0;
+                const float gr = g[r];
+                if (job->dtype == F32) {
+                    const float *yi = (const float *)job->y + at;
+                    float *restrict oi = (float *)job->out + at;
+                    for (int64_t c = 0; c < cw; c++) ys[r][c] = yi[c];
+                    for (int64_t c = 0; c < cw; c++) v[r][c] = ys[r][c] > 0.0f ? gr * w[c] : 0.0f;
+                    memcpy(oi, v[r], cw * sizeof(float));
+                } else {
+                    const uint16_t *yi = (const uint16_t *)job->y + at;
+                    uint16_t *restrict oi = (uint16_t *)job->out + at;
+                    for (int64_t c = 0; c < cw; c++) ys[r][c] = bf16_to_f32(yi[c]);
+                    for (int64_t c = 0; c < cw; c++) v[r][c] = ys[r][c] > 0.0f ? gr * w[c] : 0.0f;
+                    to_bf16(v[r], oi, cw);
+                    for (int64_t c = 0; c < cw; c++) v[r][c] = bf16_to_f32(oi[c]); /* the sums add what is stored */
+                }
             }
-        } else {
-            const uint16_t *yi = (const uint16_t *)job->y + i * h;
-            uint16_t *oi = (uint16_t *)job->out + i * h;
-            const float gi = bf16_to_f32(((const uint16_t *)job->grad)[i]);
-            for (int64_t c = 0; c < h; c++) {
-                float yc = bf16_to_f32(yi[c]);
-                uint16_t v = yc > 0.0f ? f32_to_bf16(gi * w[c]) : (uint16_t)0;
-                oi[c] = v;
-                cs[c] += bf16_to_f32(v);
-                wg[c] += yc * gi;
+            for (int64_t r = nb; r < RB; r++) {
+                memset(v[r], 0, cw * sizeof(float));
+                memset(ys[r], 0, cw * sizeof(float));
             }
+            add_rows(cs + c0, v, NULL, cw);
+            add_rows(wg + c0, ys, g, cw);
         }
     }
 }
@@ -103,23 +166,24 @@ static void outer_rows(const job_t *job) {
 /* The mask of relu_rows without storing it: colsum += masked grad, wgrad (k, h) += x.T @ masked. */
 static void xtg_rows(const job_t *job) {
     const int64_t h = job->h, k = job->k;
-    float v[h];
-    for (int64_t i = job->row0; i < job->row1; i++) {
-        const int64_t group = i / job->group_rows;
+    float v[RB][CB], xs[RB];
+    for (int64_t i = job->row0, next; i < job->row1; i = next) {
+        next = block_end(job, i);
+        const int64_t group = i / job->group_rows, nb = next - i;
         float *cs = job->colsum + group * h, *acc = job->wgrad + group * k * h;
-        if (job->dtype == F32) {
-            const float *gi = (const float *)job->grad + i * h, *yi = (const float *)job->y + i * h;
-            for (int64_t c = 0; c < h; c++) v[c] = yi[c] > 0.0f ? gi[c] : 0.0f;
-        } else {
-            const uint16_t *gi = (const uint16_t *)job->grad + i * h, *yi = (const uint16_t *)job->y + i * h;
-            for (int64_t c = 0; c < h; c++) v[c] = bf16_to_f32(yi[c]) > 0.0f ? bf16_to_f32(gi[c]) : 0.0f;
-        }
-        for (int64_t c = 0; c < h; c++) cs[c] += v[c];
-        for (int64_t j = 0; j < k; j++) {
-            const float xj = job->dtype == F32 ? ((const float *)job->x)[i * k + j]
-                                               : bf16_to_f32(((const uint16_t *)job->x)[i * k + j]);
-            float *aj = acc + j * h;
-            for (int64_t c = 0; c < h; c++) aj[c] += xj * v[c];
+        for (int64_t c0 = 0; c0 < h; c0 += CB) {
+            const int64_t cw = h - c0 < CB ? h - c0 : CB;
+            masked_block(job, i, nb, c0, cw, v);
+            add_rows(cs + c0, v, NULL, cw);
+            for (int64_t j = 0; j < k; j++) {
+                for (int64_t r = 0; r < RB; r++) {
+                    const int64_t at = (i + r) * k + j;
+                    xs[r] = r >= nb ? 0.0f
+                          : job->dtype == F32 ? ((const float *)job->x)[at]
+                                              : bf16_to_f32(((const uint16_t *)job->x)[at]);
+                }
+                add_rows(acc + j * h + c0, v, xs, cw);
+            }
         }
     }
 }
