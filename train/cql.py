@@ -41,6 +41,11 @@ from train.networks import (
 from train.runtime import tune_allocator
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
+# Runs per chunk on a CPU thread at most, with per-member passes: a chunk's small passes and
+# losses are one op for all its runs, so fewer, larger chunks cost less Python per run (and
+# less contention for the interpreter between threads), until activations outgrow the caches
+# (benchmarks/bench_grid.py --chunks)
+MAX_RUNS_PER_CHUNK = 4
 ALPHA_PRIME_MAX = 1e6
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 
@@ -205,14 +210,17 @@ class CQL:
             speed). Default: all runs in one batched pass (``bmm`` over runs and members) on
             CUDA, and on CPU when a member's critic activations are small (under
             ``PER_MEMBER_MIN_ELEMENTS``: per-call overhead dominates there); otherwise on CPU
-            one run at a time, each member a chain of fused matmuls.
+            (``per_member``) whole rounds of equal chunks, one chunk per thread, of at most
+            ``MAX_RUNS_PER_CHUNK`` runs (15 runs on 2 threads: 4 chunks of 4, 4, 4 and 3).
         run_threads: CPU threads that work on different run chunks at the same time, each with
             ``torch.get_num_threads() // run_threads`` threads of its own (same result: runs are
             independent). Default: on CPU with several runs, one per torch thread (small layers
             scale better across runs than across the cores of one matmul); 1 elsewhere. Chunks
             left over after whole rounds of threads run last, each with all threads.
-        per_member: run every member (run x twin) as its own chain of matmuls instead of one
-            ``bmm`` per layer over all of them (default: see ``run_chunk``).
+        per_member: run every member (run x twin) of the large passes (the critic over all
+            sampled actions) as its own chain of matmuls instead of one ``bmm`` per layer over
+            the chunk's members; passes with small activations take the ``bmm`` either way
+            (default: see ``run_chunk``).
     """
 
     def __init__(
@@ -265,17 +273,24 @@ class CQL:
         self.steps_done = 0
         per_row = 1 + 3 * cfg.n_sampled_actions
         elements = cfg.batch_per_task * n_tasks * per_row * max(cfg.critic_hidden, default=1)
+        # passes with at least this many activation elements per member run member by member
+        self._member_min: int | None
         if per_member is None:
-            per_member = self.device.type == "cpu" and elements >= PER_MEMBER_MIN_ELEMENTS
-        self.per_member = per_member
-        if run_chunk is None:
-            run_chunk = 1 if self.per_member else n_runs
-        self.run_chunk = max(1, min(run_chunk, n_runs))
-        n_chunks = -(-n_runs // self.run_chunk)
+            self._member_min = PER_MEMBER_MIN_ELEMENTS if self.device.type == "cpu" else None
+        else:
+            self._member_min = 0 if per_member else None
+        self.per_member = self._member_min is not None and elements >= self._member_min
         threads = torch.get_num_threads()
         if run_threads is None:
             run_threads = threads if self.device.type == "cpu" else 1
-        self.run_threads = max(1, min(run_threads, n_chunks))
+        run_threads = max(1, run_threads)
+        if run_chunk is None and self.per_member:
+            # whole rounds of equal chunks, one per thread, of at most MAX_RUNS_PER_CHUNK runs
+            rounds = -(-n_runs // (run_threads * MAX_RUNS_PER_CHUNK))
+            run_chunk = -(-n_runs // (run_threads * rounds))
+        self.run_chunk = max(1, min(run_chunk or n_runs, n_runs))
+        n_chunks = -(-n_runs // self.run_chunk)
+        self.run_threads = min(run_threads, n_chunks)
         self._pool: ThreadPoolExecutor | None = None
         self._grad_lock = threading.Lock()  # chunks on worker threads allocate shared grads
         if self.run_threads > 1:
@@ -300,6 +315,14 @@ class CQL:
         onehot = F.one_hot(task, self.n_tasks).to(obs.dtype)
         return torch.cat([obs, onehot], dim=-1)
 
+    def _per_member_pass(self, rows: int, width: int) -> bool:
+        """Whether a pass over ``rows`` rows per member (x actions per row, for a critic) of
+        ``width`` units runs member by member. By default on CPU only the passes with large
+        activations do (the critic's over every sampled action); the rest (actor, target and
+        policy-action critics: one action per row) take one ``bmm`` per layer over the chunk's
+        runs. ``per_member=True``: every pass; False: none."""
+        return self._member_min is not None and rows * width >= self._member_min
+
     def _compute_dtype(self) -> torch.dtype | None:
         """dtype of matmul operands (None: as stored, fp32)."""
         return torch.bfloat16 if self.cfg.precision == "bf16" else None
@@ -311,7 +334,7 @@ class CQL:
         if layers is None:
             layers = cast_layers(self.actor.layers(runs=runs), self._compute_dtype())
         with self._autocast():
-            out = run_layers(x, layers, self.per_member)
+            out = run_layers(x, layers, self._per_member_pass(x.shape[1], layers[0][0].shape[-1]))
         mean, log_std = out.float().chunk(2, dim=-1)
         return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
 
@@ -327,7 +350,8 @@ class CQL:
         if layers is None:
             layers = cast_layers(net.layers(detach, runs), self._compute_dtype())
         with self._autocast():
-            q = critic_values(layers, x, actions, self.per_member)
+            per_member = self._per_member_pass(actions.shape[1] * actions.shape[2], layers[0][0].shape[-1])
+            q = critic_values(layers, x, actions, per_member)
         return q.float()
 
     def _noise(self, rows: int, runs: slice) -> tuple[Tensor, Tensor]:

@@ -9,6 +9,7 @@ from collections.abc import Callable
 import pytest
 import torch
 
+import train.cql
 from train import kernels
 from train.config import make_config
 from train.cql import (
@@ -359,12 +360,26 @@ def test_zero_weight_removes_a_row(gen, piece):
 # --- the stacked model ----------------------------------------------------------------------
 
 
-@pytest.mark.parametrize(("run_chunk", "per_member"), [(1, True), (2, True), (3, False), (2, False)])
-def test_ensemble_equals_separate_runs(gen, run_chunk, per_member):
+def large_passes_only(monkeypatch) -> None:
+    """Make the tiny test shapes take the default CPU split of the paper shape: the critic pass
+    over all sampled actions (12 rows x 13 actions x 32 units per member) runs member by
+    member, the one-action passes (12 x 32) one bmm per layer."""
+    monkeypatch.setattr(train.cql, "PER_MEMBER_MIN_ELEMENTS", 12 * 32 + 1)
+
+
+@pytest.mark.parametrize(
+    ("run_chunk", "per_member"), [(1, True), (2, True), (3, False), (2, False), (2, "large"), (None, "large")]
+)
+def test_ensemble_equals_separate_runs(gen, monkeypatch, run_chunk, per_member):
     cfg = small_config(cql_lagrange=True)
     seeds = [3, 11, 5]
+    if per_member == "large":
+        large_passes_only(monkeypatch)
+        per_member = None
     stacked = CQL(cfg, OBS, ACT, TASKS, n_runs=3, seeds=seeds, run_chunk=run_chunk, per_member=per_member)
-    singles = [CQL(cfg, OBS, ACT, TASKS, n_runs=1, seeds=[s]) for s in seeds]
+    if per_member is None:
+        assert stacked.per_member and stacked._per_member_pass(12 * 13, 32) and not stacked._per_member_pass(12, 32)
+    singles = [CQL(cfg, OBS, ACT, TASKS, n_runs=1, seeds=[s], per_member=False) for s in seeds]
     for _ in range(4):
         batch = random_batch(gen, 3, 12)
         got = stacked.update(batch)
