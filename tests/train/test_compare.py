@@ -97,16 +97,30 @@ def test_mean_ci_uses_student_t():
     assert m == 0.5 and np.isnan(h)
 
 
-def test_compare_with_ensembles_matches_one_by_one(tiny_spec, tmp_path):
-    seq = compare(tiny_spec, POLICIES, 1, tiny_config(), tmp_path / "seq", progress=False)
-    ens = compare(tiny_spec, POLICIES, 1, tiny_config(), tmp_path / "ens", progress=False, ensemble=3)
+def test_compare_with_ensembles_matches_one_by_one(tiny_spec, tmp_path, monkeypatch):
+    """One ensemble over the whole grid (every policy and both seeds) trains each run as alone."""
+    import train.compare
+
+    grid, sizes = len(POLICIES) * 2, []
+    real = train.compare.fit_many
+
+    def spy(out, jobs, *args, **kwargs):
+        sizes.append(len(jobs))
+        return real(out, jobs, *args, **kwargs)
+
+    monkeypatch.setattr(train.compare, "fit_many", spy)
+    seq = compare(tiny_spec, POLICIES, 2, tiny_config(), tmp_path / "seq", progress=False)
+    ens = compare(tiny_spec, POLICIES, 2, tiny_config(), tmp_path / "ens", progress=False, ensemble=grid)
+    assert sizes == [grid]  # the one-by-one grid never called it
     for policy in POLICIES:
-        a = [json.loads(x) for x in (tmp_path / "seq" / policy / "seed0" / "metrics.jsonl").open()]
-        b = [json.loads(x) for x in (tmp_path / "ens" / policy / "seed0" / "metrics.jsonl").open()]
-        qa = [r["q_loss"] for r in a if "q_loss" in r]
-        qb = [r["q_loss"] for r in b if "q_loss" in r]
-        assert qa == pytest.approx(qb, rel=1e-4)
+        for seed in ("seed0", "seed1"):
+            a = [json.loads(x) for x in (tmp_path / "seq" / policy / seed / "metrics.jsonl").open()]
+            b = [json.loads(x) for x in (tmp_path / "ens" / policy / seed / "metrics.jsonl").open()]
+            qa = [r["q_loss"] for r in a if "q_loss" in r]
+            qb = [r["q_loss"] for r in b if "q_loss" in r]
+            assert qa and qa == pytest.approx(qb, rel=1e-4)
     assert set(ens["policies"]) == set(seq["policies"])
+    assert all(ens["policies"][p]["seeds"] == [0, 1] for p in POLICIES)
 
 
 def test_ensembles_continue_runs_left_at_different_steps(tiny_spec, tmp_path):
