@@ -37,7 +37,6 @@ _FLAGS = ["-O3", "-march=native", "-shared", "-fPIC"]
 if platform.machine().lower() in ("x86_64", "amd64"):
     _FLAGS.insert(2, "-mprefer-vector-width=512")  # AVX-512 CPUs: gcc would pick 256-bit vectors
 XTG_MAX_INPUTS = 64  # above this, x.T @ m is better left to a matmul
-MAX_WIDTH = 1 << 14  # the xtg kernel keeps one row of h floats on its stack
 
 
 def cache_dir() -> Path:
@@ -181,7 +180,7 @@ def relu_backward_xtg(grad: Tensor, y: Tensor, x: Tensor) -> tuple[Tensor, Tenso
     partial_xtg = torch.zeros(_threads(), groups, k, h, dtype=torch.float32)
     lib = library()
     assert lib is not None and supports(grad, y, x) and grad.shape == y.shape and x.shape[:-1] == y.shape[:-1]
-    assert 0 < k <= XTG_MAX_INPUTS and h <= MAX_WIDTH
+    assert 0 < k <= XTG_MAX_INPUTS
     used = lib.relu_backward_xtg(
         _DTYPES[y.dtype], grad.data_ptr(), y.data_ptr(), x.data_ptr(), partial_sums.data_ptr(),
         partial_xtg.data_ptr(), groups * rows, h, k, rows, partial_sums.shape[0],

@@ -158,7 +158,7 @@ def _through_relu(upstream: Tensor, h: Tensor) -> tuple[Tensor, Tensor | None]:
 
 def _small_input(x: Tensor, h: Tensor) -> bool:
     """Whether layer 0's weight gradient goes to :func:`kernels.relu_backward_xtg`."""
-    return x.shape[1] <= kernels.XTG_MAX_INPUTS and h.shape[1] <= kernels.MAX_WIDTH and kernels.supports(x, h)
+    return x.shape[1] <= kernels.XTG_MAX_INPUTS and kernels.supports(x, h)
 
 
 def mlp(x: Tensor, layers: Sequence[tuple[Tensor, Tensor]]) -> Tensor:

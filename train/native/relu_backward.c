@@ -11,7 +11,6 @@
  * the blocks that the returned thread count filled. Rows are split over threads (see launch).
  * Built and loaded by train/kernels.py.
  */
-#include <math.h>
 #include <pthread.h>
 #include <stdint.h>
 #include <string.h>
