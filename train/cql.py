@@ -469,8 +469,7 @@ class CQL:
 
     def update(self, batch: Batch) -> dict[str, Tensor]:
         """One gradient step of every run on ``batch`` (R, B, ...); returns metrics (R,)."""
-        for p in self._trainable():
-            p.grad = None
+        self.optimizer.zero_grad(set_to_none=True)
         chunks = [
             slice(start, min(start + self.run_chunk, self.n_runs))
             for start in range(0, self.n_runs, self.run_chunk)

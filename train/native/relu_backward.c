@@ -64,6 +64,11 @@ typedef struct {
  * rows are zeros. */
 enum { RB = 8, CB = 256 };
 
+/* Element at of a float32 or bfloat16 array, as float32. */
+static inline float element(int dtype, const void *p, int64_t at) {
+    return dtype == F32 ? ((const float *)p)[at] : bf16_to_f32(((const uint16_t *)p)[at]);
+}
+
 /* The end of the block of rows that starts at i: RB rows, or fewer at its group's or range's end. */
 static inline int64_t block_end(const job_t *job, int64_t i) {
     int64_t end = (i / job->group_rows + 1) * job->group_rows;
@@ -128,9 +133,7 @@ static void outer_rows(const job_t *job) {
         const int64_t group = i / job->group_rows, nb = next - i;
         float *cs = job->colsum + group * h, *wg = job->wgrad + group * h;
         for (int64_t r = 0; r < RB; r++)
-            g[r] = r >= nb ? 0.0f
-                 : job->dtype == F32 ? ((const float *)job->grad)[i + r]
-                                     : bf16_to_f32(((const uint16_t *)job->grad)[i + r]);
+            g[r] = r < nb ? element(job->dtype, job->grad, i + r) : 0.0f;
         for (int64_t c0 = 0; c0 < h; c0 += CB) {
             const int64_t cw = h - c0 < CB ? h - c0 : CB;
             const float *w = job->w + group * h + c0;
@@ -175,12 +178,7 @@ static void xtg_rows(const job_t *job) {
             masked_block(job, i, nb, c0, cw, v);
             add_rows(cs + c0, v, NULL, cw);
             for (int64_t j = 0; j < k; j++) {
-                for (int64_t r = 0; r < RB; r++) {
-                    const int64_t at = (i + r) * k + j;
-                    xs[r] = r >= nb ? 0.0f
-                          : job->dtype == F32 ? ((const float *)job->x)[at]
-                                              : bf16_to_f32(((const uint16_t *)job->x)[at]);
-                }
+                for (int64_t r = 0; r < RB; r++) xs[r] = r < nb ? element(job->dtype, job->x, (i + r) * k + j) : 0.0f;
                 add_rows(acc + j * h + c0, v, xs, cw);
             }
         }
