@@ -68,25 +68,42 @@ def pointmaze(
     _run("pointmaze", params, cache, quiet)
 
 
-#: The scripted Meta-World generators, one command each with the same options: name -> help.
-_SCRIPTED = {
-    "metaworld": "Meta-World v3 door/drawer data in 200-step episodes, binary success rewards.",
-    "metaworld-door-drawer": "Meta-World door and drawer in one scene: one observation for all four tasks, "
-                             "the oracle success of every task in every row, 200-step episodes.",
-}
+@generate_app.command("metaworld")
+def metaworld(task: Task = "door-open", quality: Quality = "expert", transitions: Transitions = 2000,
+              seed: Seed = 0, cache: Cache = None, quiet: Quiet = False) -> None:
+    """Meta-World v3 door/drawer data in 200-step episodes, binary success rewards."""
+    _run("metaworld", {"task": task, "quality": quality, "transitions": transitions, "seed": seed},
+         cache, quiet)
 
 
-def _add_scripted_command(generator: str, help_text: str) -> None:
-    def command(task: Task = "door-open", quality: Quality = "expert", transitions: Transitions = 2000,
-                seed: Seed = 0, cache: Cache = None, quiet: Quiet = False) -> None:
-        params = {"task": task, "quality": quality, "transitions": transitions, "seed": seed}
-        _run(generator, params, cache, quiet)
-
-    generate_app.command(generator, help=help_text)(command)
-
-
-for _generator, _help in _SCRIPTED.items():
-    _add_scripted_command(_generator, _help)
+@generate_app.command("metaworld-door-drawer")
+def metaworld_door_drawer(
+    task: Task = "door-open",
+    quality: Annotated[str, typer.Option(
+        help="replay (an online SAC learner's buffer until the stop rule), medium (that learner's "
+             "policy at the stop), expert (scripted policy) or scripted-mix (scripted policy with "
+             "a random-action probability falling from 1 to 0).")] = "expert",
+    transitions: Transitions = 2000,
+    seed: Seed = 0,
+    stop_success: Annotated[float | None, typer.Option(
+        help="replay/medium: stop at the first evaluation with at least this success (0.5).")] = None,
+    eval_every: Annotated[int | None, typer.Option(
+        help="replay/medium: environment steps between evaluations (5000).")] = None,
+    eval_episodes: Annotated[int | None, typer.Option(
+        help="replay/medium: episodes per evaluation (10).")] = None,
+    replay_transitions: Annotated[int | None, typer.Option(
+        help="medium: the row budget of the replay whose learner is rolled out (152000).")] = None,
+    cache: Cache = None,
+    quiet: Quiet = False,
+) -> None:
+    """Meta-World door and drawer in one scene: one observation for all four tasks, the oracle
+    success of every task in every row, 200-step episodes."""
+    params: dict[str, Any] = {"task": task, "quality": quality, "transitions": transitions,
+                              "seed": seed}
+    learner = {"stop_success": stop_success, "eval_every": eval_every,
+               "eval_episodes": eval_episodes, "replay_transitions": replay_transitions}
+    params.update({k: v for k, v in learner.items() if v is not None})
+    _run("metaworld-door-drawer", params, cache, quiet)
 
 
 @generate_app.command("antmaze-shaped")

@@ -1,4 +1,5 @@
-# Meta-World door and drawer in one scene, 4 tasks, following the CDS/UDS paper's protocol.
+# Meta-World door and drawer in one scene, 4 tasks, the CDS/UDS paper's composition on data made the
+# paper's way.
 #
 # One MuJoCo scene composed from Meta-World v3's own assets (Sawyer base, the door of
 # sawyer_door_pull.xml, the drawer of sawyer_drawer.xml), so all four tasks share one 39-dim
@@ -6,17 +7,22 @@
 # relabel/sources/generate/door_drawer.py. Each task starts with its own object in its Meta-World
 # start state (door-close: door open; drawer-close: drawer open) and the other object closed.
 #
-# door-open and drawer-close get 152k transitions of medium-replay-like data (the scripted policy
-# with a random-action probability falling from 1 to 0 across 760 episodes), door-close and
-# drawer-open 2k expert transitions (10 episodes), as in the paper. Episodes are 200 steps and do
-# not end at success. Rewards are binary success from the task's own Meta-World test; every row
-# carries the oracle success of all four tasks (for `all`, `cds` and the shared-data statistic).
-# The earlier two-scene benchmark is specs/metaworld_two_scenes.yaml.
+# door-open and drawer-close: `quality: replay`, the replay buffer of an online learner, as the
+# paper's (and D4RL's) medium-replay data: stable-baselines3 SAC trained from scratch on the task's
+# Meta-World v3 shaped reward, every transition it collected, in order, until the stop rule or the
+# row budget (152k), whichever comes first. Stop rule, fixed before any offline result: every 5000
+# environment steps 10 evaluation episodes of the deterministic policy; stop at the first
+# evaluation with >= 50% success (the policy is then "medium"). door-close and drawer-open: 2k
+# scripted expert transitions (10 episodes), as in the paper. Episodes are 200 steps and do not
+# end at success. Rewards are binary success from the task's own Meta-World test; every row carries
+# the oracle success of all four tasks (for `all`, `cds` and the shared-data statistic). The
+# scripted stand-in of results/v3/ is specs/metaworld_door_drawer_scripted.yaml.
 name: metaworld-door-drawer
 tasks:
   - name: door-open
     source: {kind: generate, generator: metaworld-door-drawer,
-             params: {task: door-open, quality: medium, transitions: 152000, seed: 0}}
+             params: {task: door-open, quality: replay, transitions: 152000, seed: 0,
+                     stop_success: 0.5, eval_every: 5000, eval_episodes: 10}}
   - name: door-close
     source: {kind: generate, generator: metaworld-door-drawer,
              params: {task: door-close, quality: expert, transitions: 2000, seed: 0}}
@@ -25,7 +31,8 @@ tasks:
              params: {task: drawer-open, quality: expert, transitions: 2000, seed: 0}}
   - name: drawer-close
     source: {kind: generate, generator: metaworld-door-drawer,
-             params: {task: drawer-close, quality: medium, transitions: 152000, seed: 0}}
+             params: {task: drawer-close, quality: replay, transitions: 152000, seed: 0,
+                     stop_success: 0.5, eval_every: 5000, eval_episodes: 10}}
 reward: {kind: from_source}
 split: {kind: per_source}
 sharing:

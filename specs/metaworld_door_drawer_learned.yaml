@@ -6,7 +6,8 @@ name: metaworld-door-drawer-learned
 tasks:
   - name: door-open
     source: {kind: generate, generator: metaworld-door-drawer,
-             params: {task: door-open, quality: medium, transitions: 152000, seed: 0}}
+             params: {task: door-open, quality: replay, transitions: 152000, seed: 0,
+                     stop_success: 0.5, eval_every: 5000, eval_episodes: 10}}
   - name: door-close
     source: {kind: generate, generator: metaworld-door-drawer,
              params: {task: door-close, quality: expert, transitions: 2000, seed: 0}}
@@ -15,7 +16,8 @@ tasks:
              params: {task: drawer-open, quality: expert, transitions: 2000, seed: 0}}
   - name: drawer-close
     source: {kind: generate, generator: metaworld-door-drawer,
-             params: {task: drawer-close, quality: medium, transitions: 152000, seed: 0}}
+             params: {task: drawer-close, quality: replay, transitions: 152000, seed: 0,
+                     stop_success: 0.5, eval_every: 5000, eval_episodes: 10}}
 reward: {kind: from_source}
 split: {kind: per_source}
 sharing:

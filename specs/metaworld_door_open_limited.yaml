@@ -1,6 +1,7 @@
-# The paper's Table 9 setting on the one-scene Meta-World: door-open has only 2k expert transitions of
+# The paper's Table 9 "expert 2k" row on the one-scene Meta-World ("medium 2k":
+# specs/metaworld_door_open_medium2k.yaml; the full replay: specs/metaworld_door_drawer.yaml): door-open has only 2k expert transitions of
 # its own (10 episodes, like door-close and drawer-open), so what it learns beyond imitation must come
-# from the other tasks' data: door-close 2k expert, drawer-open 2k expert, drawer-close 152k medium
+# from the other tasks' data: door-close 2k expert, drawer-open 2k expert, drawer-close the learner's replay
 # (as in specs/metaworld_door_drawer.yaml). The policies of that table: none, uds, cuds. The table's
 # number is door-open's success; the other tasks are evaluated too.
 name: metaworld-door-open-limited
@@ -16,7 +17,8 @@ tasks:
              params: {task: drawer-open, quality: expert, transitions: 2000, seed: 0}}
   - name: drawer-close
     source: {kind: generate, generator: metaworld-door-drawer,
-             params: {task: drawer-close, quality: medium, transitions: 152000, seed: 0}}
+             params: {task: drawer-close, quality: replay, transitions: 152000, seed: 0,
+                     stop_success: 0.5, eval_every: 5000, eval_episodes: 10}}
 reward: {kind: from_source}
 split: {kind: per_source}
 sharing:

@@ -7,6 +7,10 @@ Layout under the cache root (``$RELABEL_CACHE`` or ``~/.cache/relabel``)::
         <dataset-id>/data/                the Minari dataset: the path ensure_dataset returns
     .<generator>-<key>.tmp-<pid>/         a generation in progress (or one that was killed:
                                           the next generation removes it once <pid> is dead)
+    .<generator>-<key>.resume/            checkpoints of a resumable generation (the online
+                                          collector's); removed once the entry is complete
+    .<generator>-<key>.lock               held while one process generates the entry; another
+                                          process asking for it waits, then reads the entry
 
 ``key`` hashes the generator name, its normalised parameters (defaults filled in, sorted) and
 the generator's version, so changing how a generator works changes every key it makes.
@@ -14,11 +18,13 @@ the generator's version, so changing how a generator works changes every key it 
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import json
 import os
 import shutil
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -38,14 +44,16 @@ class Generator:
     name: str
     version: int
     normalize: Callable[[Mapping[str, Any]], dict[str, Any]]
-    run: Callable[[dict[str, Any], Path, bool], Path]  # (params, minari root, progress) -> data
+    # (params, minari root, progress, resume folder) -> data folder; the resume folder's parent
+    # is the cache root, where a generator may ask for the entries it builds on.
+    run: Callable[[dict[str, Any], Path, bool, Path], Path]
 
 
 def _pointmaze() -> Generator:
     from relabel.sources.generate import pointmaze
 
     return Generator("pointmaze", pointmaze.VERSION, pointmaze.normalize_params,
-                     lambda p, root, progress: pointmaze.generate_pointmaze(
+                     lambda p, root, progress, _: pointmaze.generate_pointmaze(
                          **p, progress=progress, root=root))
 
 
@@ -53,7 +61,7 @@ def _metaworld() -> Generator:
     from relabel.sources.generate import metaworld
 
     return Generator("metaworld", metaworld.VERSION, metaworld.normalize_params,
-                     lambda p, root, progress: metaworld.generate_metaworld(
+                     lambda p, root, progress, _: metaworld.generate_metaworld(
                          **p, progress=progress, root=root))
 
 
@@ -62,15 +70,15 @@ def _door_drawer() -> Generator:
 
     return Generator(door_drawer_data.GENERATOR, door_drawer_data.VERSION,
                      door_drawer_data.normalize_params,
-                     lambda p, root, progress: door_drawer_data.generate_door_drawer(
-                         **p, progress=progress, root=root))
+                     lambda p, root, progress, work: door_drawer_data.generate_door_drawer(
+                         **p, progress=progress, root=root, work=work))
 
 
 def _antmaze() -> Generator:
     from relabel.sources.generate import antmaze
 
     return Generator("antmaze-shaped", antmaze.VERSION, antmaze.normalize_params,
-                     lambda p, root, progress: antmaze.generate_antmaze_shaped(
+                     lambda p, root, progress, _: antmaze.generate_antmaze_shaped(
                          **p, progress=progress, root=root))
 
 
@@ -167,16 +175,37 @@ def ensure_dataset(
     cached = _entry_dataset(entry)
     if cached is not None:
         return cached
+    root.mkdir(parents=True, exist_ok=True)
+    with _entry_lock(root / f".{entry.name}.lock"):
+        cached = _entry_dataset(entry)  # made by another process while this one waited
+        if cached is not None:
+            return cached
+        return _generate(gen, normalized, root, entry, progress)
+
+
+@contextlib.contextmanager
+def _entry_lock(path: Path) -> Iterator[None]:
+    """Hold an exclusive lock on ``path`` (waiting for another holder) for the duration."""
+    with open(path, "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def _generate(gen: Generator, normalized: dict[str, Any], root: Path, entry: Path,
+              progress: bool) -> Path:
     if entry.exists():
         # Entries appear only by rename when complete, so this one was damaged afterwards.
         shutil.rmtree(entry)
-    root.mkdir(parents=True, exist_ok=True)
     remove_stale_temps(root)  # what killed generations left
+    work = root / f".{entry.name}.resume"
     tmp = temp_name(entry)
     shutil.rmtree(tmp, ignore_errors=True)  # only this process writes under its own pid
     try:
         tmp.mkdir()
-        data = gen.run(normalized, tmp, progress)
+        data = gen.run(normalized, tmp, progress, work)
         meta = {"generator": gen.name, "params": normalized, "version": gen.version,
                 "layout": GENERATOR_VERSION, "dataset": str(data.relative_to(tmp))}
         (tmp / ENTRY_FILE).write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
@@ -193,4 +222,5 @@ def ensure_dataset(
     result = _entry_dataset(entry)
     if result is None:  # pragma: no cover - the rename above made it complete
         raise RuntimeError(f"generated dataset missing after rename: {entry}")
+    shutil.rmtree(work, ignore_errors=True)
     return result

@@ -21,7 +21,9 @@ task's own object in the state Meta-World's env of the task starts it in (door-c
 at -pi/2 as ``SawyerDoorCloseEnvV3``; drawer-close: drawer out by 0.15 as
 ``SawyerDrawerCloseEnvV3``), the other object closed.
 
-Reward: 1.0 when the task's own Meta-World success test holds, else 0.0. ``info["success"]``
+Reward: 1.0 when the task's own Meta-World success test holds, else 0.0; with ``dense=True``
+the task's Meta-World v3 shaped reward instead (``door_drawer_reward``, 0 to 10), which the
+online collector learns from. ``info["success"]``
 is that test; ``info["successes"]`` holds all four tests, (4,) bool in ``TASKS`` order, each
 the success test of that task's Meta-World env with the target its ``reset_model`` derives from
 the object's base position (``task_successes``). Episodes: ``EPISODE_STEPS`` steps, never ended
@@ -38,6 +40,7 @@ import numpy as np
 from gymnasium.spaces import Box
 from metaworld.sawyer_xyz_env import RenderMode, SawyerXYZEnv
 
+from relabel.sources.generate.door_drawer_reward import RewardInputs, dense_reward
 from relabel.sources.generate.door_drawer_scene import DOOR_POS, DRAWER_POS, scene_path
 
 TASKS = ("door-open", "door-close", "drawer-open", "drawer-close")
@@ -97,10 +100,12 @@ class SawyerDoorDrawerEnv(SawyerXYZEnv):
         camera_name: camera of rendered frames (Meta-World's, e.g. "corner").
         width: rendered width in pixels.
         height: rendered height in pixels.
+        dense: reward the task's Meta-World v3 shaped reward instead of binary success.
     """
 
     def __init__(self, task: str = "door-open", render_mode: RenderMode | None = None,
-                 camera_name: str | None = None, width: int = 480, height: int = 480) -> None:
+                 camera_name: str | None = None, width: int = 480, height: int = 480,
+                 dense: bool = False) -> None:
         check_task(task)
         self._scene_file = str(scene_path())  # read by model_name inside super().__init__
         super().__init__(hand_low=(-0.5, 0.40, 0.05), hand_high=(0.5, 1.0, 0.5),
@@ -122,6 +127,8 @@ class SawyerDoorDrawerEnv(SawyerXYZEnv):
         self._drawer_qpos = self.model.joint("goal_slidey").qposadr.item()
         self._drawer_qvel = self.model.joint("goal_slidey").dofadr.item()
         self.successes = np.zeros(len(TASKS), dtype=bool)
+        self.dense = dense
+        self.obj_init = np.zeros(3)
 
     @property
     def model_name(self) -> str:
@@ -162,8 +169,29 @@ class SawyerDoorDrawerEnv(SawyerXYZEnv):
         self._target_pos = self.target()
         self.model.site("goal").pos = self._target_pos
         self.set_state(qpos, qvel)  # runs mj_forward
+        self.obj_init = self._task_object_start()
         self.successes = task_successes(self.model, self.data)
         return self._get_obs()
+
+    def _task_object_start(self) -> np.ndarray:
+        """The object start the task's own env records (``RewardInputs.obj_init``)."""
+        if self.task == "drawer-close":
+            return self.data.body("drawer_link").xpos + DRAWER_CLOSE_HANDLE
+        return self.model.body("door" if self.task.startswith("door") else "drawer").pos.copy()
+
+    def reward_inputs(self, obs: np.ndarray) -> RewardInputs:
+        """What the task's Meta-World reward reads, at the current state (``obs`` its reading)."""
+        if self.task.startswith("door"):
+            obj = obs[4:7]
+        elif self.task == "drawer-open":
+            obj = obs[11:14]
+        else:
+            obj = obs[11:14] + DRAWER_CLOSE_HANDLE - DRAWER_HANDLE
+        return RewardInputs(
+            hand=np.array(obs[:3]), tcp=np.array(self.tcp_center), obj=np.array(obj),
+            target=self.target(), door_angle=float(self.data.qpos[self._door_qpos]),
+            init_tcp=np.array(self.init_tcp), obj_init=np.array(self.obj_init),
+            hand_init=np.array(self.hand_init_pos), target_radius=float(self.TARGET_RADIUS))
 
     def reset(self, seed: int | None = None,
               options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
@@ -186,7 +214,8 @@ class SawyerDoorDrawerEnv(SawyerXYZEnv):
     def evaluate_state(self, obs: np.ndarray, action: np.ndarray) -> tuple[float, dict[str, Any]]:
         self.successes = task_successes(self.model, self.data)
         own = bool(self.successes[self.task_index])
-        return float(own), {"success": own, "successes": self.successes.copy()}
+        reward = dense_reward(self.task, self.reward_inputs(obs), action) if self.dense else float(own)
+        return reward, {"success": own, "successes": self.successes.copy()}
 
 
 def make_door_drawer_env(task: str, seed: int | None = None, **kwargs: Any) -> SawyerDoorDrawerEnv:

@@ -1,4 +1,4 @@
-"""Data of the door/drawer scene: scripted experts and replay-like mixtures of them.
+"""Data of the door/drawer scene: an online learner's replay, its policy, and scripted experts.
 
 Scripted policies (``ScriptedPolicy``): Meta-World's own v3 policy of each task, fed the
 observation it was written for: its object's position in ``obs[4:7]`` (the drawer handle moved
@@ -8,8 +8,20 @@ the policy holds the hand still (zero move, same grip). Meta-World's door-open p
 otherwise keep pushing the door past the success band; with the hold, every task's expert ends
 its 200-step episodes solved.
 
-Data: ``expert`` and ``medium`` as ``scripted`` describes them: the scripted policy with small
-Gaussian noise, and a replay-like mixture whose episodes improve from random to expert.
+Data (``quality``):
+
+- ``replay``: the paper's medium-replay data. SAC (``collector``) learns the task from scratch
+  on its Meta-World v3 shaped reward (``door_drawer_reward``) and every transition it collected
+  is kept, in order, until the stop rule holds (every ``eval_every`` steps ``eval_episodes``
+  evaluation episodes of the deterministic policy; stop at the first evaluation with success
+  >= ``stop_success``) or ``transitions`` rows are collected, whichever comes first. So the
+  dataset may be shorter than ``transitions``. The learner's curve, its policy at the stop and
+  a summary (share of successful rows, coverage) are kept in the cache entry's ``learner/``.
+- ``medium``: ``transitions`` rows of the sampled (stochastic) policy of that learner at its
+  stop (the replay with ``replay_transitions`` rows and the same seed and stop rule).
+- ``expert``: the scripted policy with small Gaussian noise (``scripted``).
+- ``scripted-mix``: the scripted policy with a random-action probability falling from 1 to 0
+  across the episodes (``scripted``'s "medium"), the stand-in used before ``replay``.
 
 Stored per episode (T = 200 except a shorter last episode): observations (T+1, 39) float64 in the
 layout of ``door_drawer`` (goal hidden), actions (T, 4) float32, rewards (T,) float32 = 1.0 where
@@ -21,14 +33,21 @@ for all four tasks: each task's success test on the same simulator state.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from relabel.sources.generate import door_drawer as scene
+from relabel.sources.generate.params import check_params
 from relabel.sources.generate.scripted import EpisodeActions, ScriptedGenerator
 from relabel.sources.generate.writing import episode_buffer
 
-VERSION = 1
+VERSION = 2
+QUALITIES = ("replay", "medium", "expert", "scripted-mix")
+LEARNER_DEFAULTS = {"stop_success": 0.5, "eval_every": 5000, "eval_episodes": 10,
+                    "replay_transitions": 152000}
+LEARNER_PARAMS = {"replay": ("stop_success", "eval_every", "eval_episodes"),
+                  "medium": ("stop_success", "eval_every", "eval_episodes", "replay_transitions")}
 GENERATOR = "metaworld-door-drawer"
 POLICY_CLASSES = {
     "door-open": "SawyerDoorOpenV3Policy",
@@ -105,13 +124,55 @@ def run_episode(env: scene.SawyerDoorDrawerEnv, policy: ScriptedPolicy, rng: np.
     )
 
 
+def normalize_params(params: Any) -> dict[str, Any]:
+    """Check the generator's parameters and fill defaults; ``ValueError`` (one line) if bad.
+
+    The learner's parameters (``LEARNER_PARAMS``) belong to ``replay`` and ``medium`` only.
+    """
+    quality = params.get("quality") if isinstance(params, dict) else None
+    allowed = LEARNER_PARAMS.get(quality, ()) if isinstance(quality, str) else ()
+    extra = sorted(k for k in LEARNER_DEFAULTS if k in params and k not in allowed)
+    if extra:
+        raise ValueError(f"{GENERATOR}: parameter {extra[0]!r} applies to quality "
+                         f"{' or '.join(q for q, names in LEARNER_PARAMS.items() if extra[0] in names)}"
+                         f" only, not {quality!r}")
+    out = check_params(GENERATOR, params, choices={"task": scene.TASKS, "quality": QUALITIES},
+                       positive_ints=("transitions", *(k for k in allowed if k != "stop_success")),
+                       nonnegative_ints=("seed",),
+                       nonnegative_floats=("stop_success",) if "stop_success" in allowed else (),
+                       defaults={k: LEARNER_DEFAULTS[k] for k in allowed})
+    if out.get("stop_success", 0.0) > 1.0:
+        raise ValueError(f"{GENERATOR}: stop_success must be in [0, 1], got {out['stop_success']}")
+    return out
+
+
 def generate_door_drawer(task: str, quality: str, transitions: int, seed: int, progress: bool = True,
-                         root: Path | None = None) -> Path:
+                         root: Path | None = None, work: Path | None = None,
+                         **learner: Any) -> Path:
     """Generate door/drawer-scene data for ``task`` as a Minari dataset under ``root``.
 
-    Arguments and result as ``scripted.ScriptedGenerator.generate``.
+    Args:
+        task: one of ``door_drawer.TASKS``.
+        quality: one of ``QUALITIES`` (module docstring).
+        transitions: rows (the row budget for ``replay``).
+        seed: seeds object positions, the learner and every other draw.
+        progress: show a progress bar.
+        root: Minari root to write into (default: Minari's own default root).
+        work: the cache's resume folder (``replay``: checkpoints; its parent, the cache root,
+            holds the replay a ``medium`` dataset rolls out the policy of).
+        **learner: ``stop_success``, ``eval_every``, ``eval_episodes``, ``replay_transitions``.
+
+    Returns:
+        The dataset's data folder, accepted by ``minari.MinariDataset(path)``.
     """
-    return SCRIPTED.generate(task, quality, transitions, seed, progress, root)
+    if quality in ("expert", "scripted-mix"):
+        inner = "medium" if quality == "scripted-mix" else "expert"
+        return SCRIPTED.generate(task, inner, transitions, seed, progress, root)
+    from relabel.sources.generate import door_drawer_learner
+
+    params = normalize_params({"task": task, "quality": quality, "transitions": transitions,
+                               "seed": seed, **learner})
+    return door_drawer_learner.generate(params, progress, root, work)
 
 
 SCRIPTED = ScriptedGenerator(
@@ -128,4 +189,3 @@ SCRIPTED = ScriptedGenerator(
     algorithm="relabel: Meta-World scripted policy in the door/drawer scene ({quality})",
     description="Meta-World door/drawer scene, {task} {quality} data: {params}",
 )
-normalize_params = SCRIPTED.normalize_params
