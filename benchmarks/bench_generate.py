@@ -1,6 +1,7 @@
 """Generation throughput against a bare env step loop replaying the same actions.
 
     .venv/bin/python benchmarks/bench_generate.py [--pointmaze N] [--metaworld N] [--door-drawer N]
+        [--collector N]
 
 "generate" times the generator's episode loop (planner/policy, stepping, recording);
 "+ write" adds writing the Minari dataset. "bare env" steps the plain gymnasium env
@@ -8,6 +9,10 @@
 ``SawyerDoorDrawerEnv``) with the actions the generator took, resetting at the same episode
 boundaries. Target: ratio >= 0.7 (generation within 1.5x of the bare loop's time). 0 skips a part.
 The door/drawer rows take the best of ``--repeats`` alternating runs of each side.
+"collector": the online SAC collector (``quality: replay``, the spec's SAC settings: one update
+per step after ``learning_starts``, one torch thread) over N environment steps against the bare
+loop of the scene's dense env with the same actions; its ratio is what the learner costs per
+step (an ideal collector would be the env's speed).
 "success": episodes solved at some step (two-scene Meta-World) or solved at their last step
 (door/drawer scene).
 """
@@ -99,22 +104,44 @@ def bench_door_drawer(task: str, quality: str, transitions: int, repeats: int) -
             "bare": max(bares), "total": max(totals), "success": success}
 
 
+def bench_collector(task: str, steps: int) -> dict:
+    """The online collector's steps/s (SAC updating at every step) against the bare env loop."""
+    from relabel.sources.generate import collector, door_drawer_learner
+
+    make = door_drawer_learner._env_maker(task)
+    with tempfile.TemporaryDirectory() as tmp:
+        start = time.perf_counter()
+        collection, _ = collector.collect_replay(
+            make, door_drawer_learner.record, rows=steps, seed=0,
+            stop=collector.StopRule(every=10**9, threshold=None), state_dir=Path(tmp) / "state",
+            checkpoint_every=10**9, progress=False)
+        gen = steps / (time.perf_counter() - start)
+    bare = _bare_rate(make(), [ep.actions for ep in collection.episodes])
+    updates = max(steps - collector.SACSettings().learning_starts, 0)
+    return {"name": f"collector {task} SAC ({updates} updates)", "n": steps, "gen": gen,
+            "bare": bare, "total": float("nan")}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--pointmaze", type=int, default=200_000)
     parser.add_argument("--metaworld", type=int, default=4_000)
     parser.add_argument("--door-drawer", type=int, default=4_000)
     parser.add_argument("--repeats", type=int, default=3, help="door/drawer: best of N runs")
+    parser.add_argument("--collector", type=int, default=3_000,
+                        help="online collector steps (the first 1000 without updates)")
     args = parser.parse_args()
     warnings.simplefilter("ignore")
     rows = [bench_pointmaze(args.pointmaze)] if args.pointmaze else []
     for task, quality in [("door-open", "expert"), ("drawer-close", "medium")]:
         if args.metaworld:
             rows.append(bench_metaworld(task, quality, args.metaworld))
-    for task, quality in [("door-open", "medium"), ("door-close", "expert"),
-                          ("drawer-open", "expert"), ("drawer-close", "medium")]:
+    for task, quality in [("door-open", "scripted-mix"), ("door-close", "expert"),
+                          ("drawer-open", "expert"), ("drawer-close", "scripted-mix")]:
         if args.door_drawer:
             rows.append(bench_door_drawer(task, quality, args.door_drawer, args.repeats))
+    if args.collector:
+        rows.append(bench_collector("drawer-close", args.collector))
     print(f"{'dataset':<36}{'steps':>9}{'generate/s':>12}{'bare env/s':>12}{'ratio':>7}"
           f"{'+ write/s':>11}{'success':>9}")
     for r in rows:

@@ -19,6 +19,7 @@ from train.rundir import atomic_write_text
 
 Precision = Literal["fp32", "bf16"]
 Algorithm = Literal["cql", "iql", "rce"]
+IQLActor = Literal["awr", "qmax"]
 
 
 class TrainError(Exception):
@@ -102,6 +103,12 @@ class TrainConfig(BaseModel):
     """IQL: inverse temperature ``beta`` of advantage-weighted regression (reference: 3.0; 10.0 AntMaze)."""
     iql_max_weight: float = Field(100.0, gt=0.0)
     """IQL: clip of ``exp(beta * advantage)`` (reference: 100)."""
+    iql_actor: IQLActor = "awr"
+    """IQL: policy extraction, ``awr`` (the reference's advantage-weighted regression: imitates every
+    batch row, shared ones included, in proportion to its weight) or ``qmax`` (maximise the learned Q
+    at the batch's states with a behaviour-cloning term on the task's own rows only; ``train.iql``)."""
+    iql_qmax_alpha: float = Field(2.5, gt=0.0)
+    """IQL ``qmax``: ``alpha`` of ``lambda = alpha / mean|Q|`` (TD3+BC's 2.5)."""
 
     # --- schedule -------------------------------------------------------------------------
     steps: int = Field(100_000, ge=1)

@@ -383,6 +383,7 @@ class StratifiedSampler:
             terminal=self.terminals[index],
             weight=weights,
             task=self.task,
+            shared=self.is_shared.reshape(-1).float(),
         )
 
     def state(self) -> Tensor:

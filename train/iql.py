@@ -16,10 +16,25 @@ Critics, by TD onto the value of the next state (no action is ever sampled)::
     y = r + discount (1 - d) V(x')                (y has no gradient)
     L_Q = mean_b  w * sum_k (Q_k(x, a) - y)^2
 
-Actor, by advantage-weighted regression (``beta = iql_temperature``, clip ``iql_max_weight``)::
+Actor (``iql_actor``). ``awr``, the reference's: advantage-weighted regression
+(``beta = iql_temperature``, clip ``iql_max_weight``)::
 
     A = min_k Qbar_k(x, a) - V(x)                 (no gradient)
     L_pi = -mean_b  w * min(exp(beta A), max_weight) * log pi(a|x)
+
+With flat weights (``beta A`` near 0) this is behaviour cloning of the whole batch, shared rows
+included: under UDS a task's actor then imitates the other tasks' actions. ``qmax`` extracts the
+policy by maximising Q instead, as the paper's CQL actor does, with a behaviour-cloning term on
+the task's own rows only (TD3+BC's form, Fujimoto and Gu 2021, with ``lambda`` normalised by the
+batch's mean ``|Q|`` so ``alpha = iql_qmax_alpha`` is scale-free)::
+
+    a~ = tanh(mu(x)),   lambda = alpha / mean_b |Q(x, a~)|   (no gradient)
+    L_pi = -mean_b  w * lambda * min_k Q_k(x, a~)  +  mean_{b own} w * |a~ - a|^2
+
+A shared row then shapes the actor only through the critic at its state, never by its action;
+the BC term keeps the actor near the task's own actions, where IQL's in-sample critic is
+trained (IQL's Q is never fitted at other actions, so an unregularised maximum would chase its
+extrapolation errors; CQL's penalty plays that part for the paper's actor).
 
 The actor is a Gaussian with mean ``tanh(mu(x))`` and log-std ``clip(sigma(x), -5, 2)`` (the
 reference's deterministic action is its mean, as here). For CUDS the exported critic is
@@ -34,7 +49,7 @@ from typing import TYPE_CHECKING
 import torch
 from torch import Tensor
 
-from train.losses import Batch, gaussian_log_prob, q_loss, td_target
+from train.losses import Batch, gaussian_log_prob, imitation_diagnostics, q_loss, td_target
 
 if TYPE_CHECKING:
     from train.agent import Agent
@@ -58,6 +73,18 @@ def awr_loss(log_prob: Tensor, adv_weights: Tensor, weights: Tensor) -> Tensor:
     return -(weights * adv_weights * log_prob).mean(-1)
 
 
+def qmax_loss(agent: Agent, x: Tensor, batch: Batch, alpha: float) -> tuple[Tensor, Tensor]:
+    """The ``qmax`` actor loss (R,) and each row's weight in its BC term (R, B)."""
+    mean, _ = agent.policy(x, LOG_STD_MIN, LOG_STD_MAX)
+    action = torch.tanh(mean)
+    q_pi = agent.critic_q(x, action.unsqueeze(2), detach=True).amin(1)[..., 0]  # (R, B)
+    lam = alpha / q_pi.detach().abs().mean(-1, keepdim=True).clamp(min=1e-6)
+    own = batch.weight if batch.shared is None else batch.weight * (1.0 - batch.shared)
+    bc = (action - batch.action).square().sum(-1)  # (R, B)
+    loss = -(batch.weight * lam * q_pi).mean(-1) + (own * bc).sum(-1) / own.sum(-1).clamp(min=1e-6)
+    return loss, own
+
+
 def noise(agent: Agent, rows: int) -> tuple[Tensor, ...]:
     """IQL samples no actions during training."""
     return ()
@@ -77,9 +104,13 @@ def losses(agent: Agent, batch: Batch, draws: tuple[Tensor, ...]) -> tuple[Tenso
     loss_q = q_loss(q_data, y, batch.weight)
     adv = q_target - v.detach()
     adv_w = advantage_weights(adv, cfg.iql_temperature, cfg.iql_max_weight)
-    mean, log_std = agent.policy(x, LOG_STD_MIN, LOG_STD_MAX)
-    log_prob = gaussian_log_prob(torch.tanh(mean), log_std, batch.action)
-    loss_pi = awr_loss(log_prob, adv_w, batch.weight)
+    if cfg.iql_actor == "qmax":
+        loss_pi, imitation = qmax_loss(agent, x, batch, cfg.iql_qmax_alpha)
+    else:
+        mean, log_std = agent.policy(x, LOG_STD_MIN, LOG_STD_MAX)
+        log_prob = gaussian_log_prob(torch.tanh(mean), log_std, batch.action)
+        loss_pi = awr_loss(log_prob, adv_w, batch.weight)
+        imitation = batch.weight * adv_w
     metrics = {
         "q_loss": loss_q,
         "value_loss": loss_v,
@@ -89,5 +120,6 @@ def losses(agent: Agent, batch: Batch, draws: tuple[Tensor, ...]) -> tuple[Tenso
         "q_target_mean": y.mean(-1),
         "advantage_mean": adv.mean(-1),
         "adv_weight_mean": adv_w.mean(-1),
+        **imitation_diagnostics(adv_w, imitation.detach(), batch.shared),
     }
     return (loss_v + loss_q + loss_pi).sum(), {k: v.detach() for k, v in metrics.items()}

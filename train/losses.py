@@ -25,16 +25,24 @@ class Batch:
     terminal: Tensor  # (R, B) float32 in {0, 1}
     weight: Tensor  # (R, B) float32 in [0, 1]
     task: Tensor  # (R, B) int64
+    shared: Tensor | None = None  # (R, B) float32, 1 on rows shared from another task
 
     @staticmethod
     def stack(batches: Sequence[Batch]) -> Batch:
         """Stack per-run batches ``(B, ...)`` into one ``(R, B, ...)`` batch."""
-        names = Batch.__dataclass_fields__
-        return Batch(**{n: torch.stack([getattr(b, n) for b in batches]) for n in names})
+        def stacked(name: str) -> Tensor | None:
+            values = [getattr(b, name) for b in batches]
+            return None if any(v is None for v in values) else torch.stack(values)
+
+        return Batch(**{n: stacked(n) for n in Batch.__dataclass_fields__})
 
     def select(self, runs: slice) -> Batch:
         """The rows of some runs (views)."""
-        return Batch(**{n: getattr(self, n)[runs] for n in Batch.__dataclass_fields__})
+        def part(name: str) -> Tensor | None:
+            value = getattr(self, name)
+            return None if value is None else value[runs]
+
+        return Batch(**{n: part(n) for n in Batch.__dataclass_fields__})
 
 
 def td_target(
@@ -86,3 +94,32 @@ def gaussian_log_prob(mean: Tensor, log_std: Tensor, actions: Tensor) -> Tensor:
     """Log-density of ``actions`` under a diagonal Gaussian, summed over the last axis."""
     z = (actions - mean) * torch.exp(-log_std)
     return (-0.5 * z.square() - log_std - _HALF_LOG_2PI).sum(-1)
+
+
+def imitation_diagnostics(adv_weights: Tensor, imitation: Tensor, shared: Tensor | None) -> dict[str, Tensor]:
+    """How much an actor's imitation term discriminates, and how much of it is shared rows'.
+
+    Args:
+        adv_weights: (R, B) the advantage weights ``min(exp(beta A), max_weight)``.
+        imitation: (R, B) each row's weight in the actor's imitation term (``w * adv_weight`` for
+            advantage-weighted regression, 0 on the rows an actor does not imitate).
+        shared: (R, B) 1 on shared rows (None: every row is the task's own).
+
+    Returns:
+        Per run (R,): ``adv_weight_{own,shared}_{mean,p90}`` (0 where a batch has no such rows);
+        ``imitation_ess``, the effective sample size ``(sum m)^2 / sum m^2`` of the imitation
+        weights ``m`` as a fraction of the batch (1: every row counts alike, i.e. cloning);
+        ``actor_shared_share``, the shared rows' part ``sum_shared m / sum m`` of the imitation.
+    """
+    shared = torch.zeros_like(adv_weights) if shared is None else shared
+    out: dict[str, Tensor] = {}
+    for name, mask in (("own", shared < 0.5), ("shared", shared >= 0.5)):
+        masked = torch.where(mask, adv_weights, torch.full_like(adv_weights, float("nan")))
+        count = mask.sum(-1)
+        out[f"adv_weight_{name}_mean"] = torch.where(
+            count > 0, masked.nansum(-1) / count.clamp(min=1), torch.zeros_like(count, dtype=adv_weights.dtype))
+        out[f"adv_weight_{name}_p90"] = torch.nan_to_num(torch.nanquantile(masked, 0.9, dim=-1), nan=0.0)
+    mass = imitation.sum(-1)
+    out["imitation_ess"] = mass.square() / imitation.square().sum(-1).clamp(min=1e-30) / imitation.shape[-1]
+    out["actor_shared_share"] = (imitation * shared).sum(-1) / mass.clamp(min=1e-30)
+    return out

@@ -22,6 +22,10 @@ from train.config import TrainError
 from train.rundir import atomic_write_text
 
 SCORE_EVALUATIONS = 3  # a run's score: the mean of its last evaluations (fewer if it has fewer)
+#: The actor's imitation diagnostics (``train.losses.imitation_diagnostics``), as the report shows them.
+DIAGNOSTICS = {"adv_weight_own_mean": "adv. weight own, mean", "adv_weight_shared_mean": "shared, mean",
+               "adv_weight_own_p90": "own, p90", "adv_weight_shared_p90": "shared, p90",
+               "imitation_ess": "imitation ESS / batch", "actor_shared_share": "shared part of imitation"}
 
 
 def t95(df: int) -> float:
@@ -103,6 +107,7 @@ def collect(out: Path, runs: Sequence[RunRef], steps: int) -> dict[str, Any]:
         entry["shared_oracle_success"] = _shared_success(manifest, policy, rounds)
         entry["selection"] = _selection(rounds)
         entry["curve"] = _curve(finished.get(policy, []), steps)
+        entry["diagnostics"] = _diagnostics(finished.get(policy, []), steps)
         result["policies"][policy] = entry
     return result
 
@@ -118,6 +123,22 @@ def _curve(runs: Sequence[RunRef], steps: int) -> list[dict[str, Any]]:
         return []
     common = sorted(set.intersection(*(set(d) for d in per_run)))
     return [{"step": step, **_stat([d[step] for d in per_run])} for step in common if step <= steps]
+
+
+def _diagnostics(runs: Sequence[RunRef], steps: int) -> dict[str, Any]:
+    """Per :data:`DIAGNOSTICS` key, mean and interval over runs of each run's mean over its logged
+    rows in the last quarter of the budget (empty where the runs' algorithm logs none)."""
+    from train.rundir import read_metrics
+
+    per_run: dict[str, list[float]] = {}
+    for run in runs:
+        rows = [r for r in read_metrics(run.run_dir / "metrics.jsonl")
+                if 0.75 * steps <= r["step"] <= steps and "adv_weight_own_mean" in r]
+        for key in DIAGNOSTICS:
+            values = [float(r[key]) for r in rows if key in r]
+            if values:
+                per_run.setdefault(key, []).append(float(np.mean(values)))
+    return {key: _stat(values) for key, values in per_run.items()}
 
 
 def _stat(values: list[float]) -> dict[str, Any]:
@@ -257,6 +278,16 @@ def _markdown(result: dict[str, Any], meta: dict[str, Any]) -> str:
                 taus = ", ".join(f"{t} {v['tau']:.2f}" for t, v in r["tasks"].items())
                 lines.append(f"| {entry['name']} | {r['round']} | {r.get('seeds', '-')} | "
                              f"{100 * r['below_0.3']:.0f}% | {100 * r['above_0.7']:.0f}% | {taus} |")
+    diagnosed = [e for e in result["policies"].values() if e.get("diagnostics")]
+    if diagnosed:
+        lines += ["", "Does the actor imitate shared rows? Advantage weights on own and shared rows, the effective "
+                  "sample size of the actor's imitation weights as a fraction of the batch (1 = cloning) and the "
+                  "shared rows' part of them; per run the mean over the last quarter of updates, then over seeds:",
+                  "", "| policy | " + " | ".join(DIAGNOSTICS.values()) + " |", "|---|" + "---|" * len(DIAGNOSTICS)]
+        for entry in diagnosed:
+            cells = [f"{entry['diagnostics'][k]['mean']:.3f}" if k in entry["diagnostics"] else "-"
+                     for k in DIAGNOSTICS]
+            lines.append(f"| {entry['name']} | " + " | ".join(cells) + " |")
     curve_steps = sorted({p["step"] for e in result["policies"].values() for p in e.get("curve") or []})
     if curve_steps:
         lines += ["", "Average success (%) at each evaluation, mean over the same seeds:", "",

@@ -122,7 +122,7 @@ def test_scripted_policy_succeeds_in_a_seeded_episode(envs, task):
 
 
 def test_generated_data_carries_oracle_for_all_tasks_and_is_seeded(tmp_path):
-    path = data.generate_door_drawer("drawer-close", "medium", 300, seed=2, progress=False,
+    path = data.generate_door_drawer("drawer-close", "scripted-mix", 300, seed=2, progress=False,
                                      root=tmp_path / "a")
     episodes = list(minari.MinariDataset(path).iterate_episodes())
     assert [len(ep.rewards) for ep in episodes] == [200, 100]
@@ -132,7 +132,7 @@ def test_generated_data_carries_oracle_for_all_tasks_and_is_seeded(tmp_path):
         np.testing.assert_array_equal(ep.rewards, ep.infos["oracle"]["drawer-close"][1:])
         assert ep.infos["oracle"]["drawer-close"][0] == 0  # starts open
         assert ep.infos["oracle"]["door-close"].all()  # the door stays closed meanwhile
-    again = data.generate_door_drawer("drawer-close", "medium", 300, seed=2, progress=False,
+    again = data.generate_door_drawer("drawer-close", "scripted-mix", 300, seed=2, progress=False,
                                       root=tmp_path / "b")
     for ep, ep2 in zip(episodes, minari.MinariDataset(again).iterate_episodes(), strict=True):
         np.testing.assert_array_equal(ep.observations, ep2.observations)

@@ -96,3 +96,70 @@ def test_iql_learns_and_ranks_rewarded_transitions_above_unrewarded(gen):
     got, want = half.update(halved), full.update(batch)
     for key in ("q_loss", "value_loss", "policy_loss"):
         torch.testing.assert_close(got[key], 0.5 * want[key], rtol=1e-5, atol=1e-7)
+
+
+def test_imitation_diagnostics_on_a_known_own_shared_split():
+    """Own rows weigh 2, shared rows 0.5 (and one shared row 8): the statistics are known."""
+    from train.losses import imitation_diagnostics
+
+    shared = torch.tensor([[0, 0, 0, 0, 1, 1, 1, 1], [0] * 8], dtype=torch.float32)
+    adv = torch.tensor([[2, 2, 2, 2, 0.5, 0.5, 0.5, 8.0], [1] * 8])
+    d = imitation_diagnostics(adv, adv, shared)
+    torch.testing.assert_close(d["adv_weight_own_mean"], torch.tensor([2.0, 1.0]))
+    torch.testing.assert_close(d["adv_weight_shared_mean"], torch.tensor([9.5 / 4, 0.0]))
+    torch.testing.assert_close(d["adv_weight_shared_p90"][0], torch.quantile(torch.tensor([0.5, 0.5, 0.5, 8.0]), 0.9))
+    mass = adv.sum(-1)
+    torch.testing.assert_close(d["imitation_ess"], mass.square() / adv.square().sum(-1) / 8)
+    torch.testing.assert_close(d["imitation_ess"][1], torch.tensor(1.0))  # flat weights: cloning
+    torch.testing.assert_close(d["actor_shared_share"], torch.tensor([9.5 / 17.5, 0.0]))
+
+
+def _shared_batch(gen, n=32):
+    obs = torch.randn(1, n, 3, generator=gen)
+    shared = (torch.arange(n) >= n // 2).float()[None]
+    return Batch(obs=obs, action=torch.rand(1, n, ACT, generator=gen) * 2 - 1, reward=(obs[..., 0] > 0).float(),
+                 next_obs=torch.randn(1, n, 3, generator=gen), terminal=torch.ones(1, n), weight=torch.ones(1, n),
+                 task=torch.zeros(1, n, dtype=torch.long), shared=shared)  # fmt: skip
+
+
+@pytest.mark.parametrize(("actor", "imitates_shared"), [("awr", True), ("qmax", False)])
+def test_only_awr_imitates_the_actions_of_shared_rows(gen, actor, imitates_shared):
+    """The actor's gradient changes with a shared row's action under AWR, never under qmax."""
+    cfg = make_config("cpu", algorithm="iql", actor_hidden=(16,), critic_hidden=(16,), eval_episodes=0,
+                      iql_actor=actor)  # fmt: skip
+    batch = _shared_batch(gen)
+    moved = Batch(**{k: getattr(batch, k) for k in Batch.__dataclass_fields__})
+    moved.action = batch.action.clone()
+    moved.action[:, 16:] = -batch.action[:, 16:]  # other actions on the shared rows only
+
+    def actor_grad(b):
+        model = Agent(cfg, 3, ACT, 1, seeds=[4])
+        model.update(b)
+        return torch.cat([p.grad.flatten() for p in model.nets["actor"].parameters() if p.grad is not None])
+
+    same = torch.allclose(actor_grad(batch), actor_grad(moved))
+    assert same != imitates_shared
+    metrics = Agent(cfg, 3, ACT, 1, seeds=[4]).update(batch)
+    if actor == "qmax":
+        assert metrics["actor_shared_share"].item() == 0.0
+    else:
+        assert 0.3 < metrics["actor_shared_share"].item() < 0.7  # flat weights: about half
+
+
+def test_qmax_actor_moves_toward_the_higher_q_action(gen):
+    """A bandit whose reward is the action's first coordinate: after training, the qmax actor's
+    action is larger there than the AWR actor's, which clones uniform random actions."""
+    n = 256
+    obs = torch.zeros(1, n, 3)
+    action = torch.rand(1, n, ACT, generator=gen) * 2 - 1
+    batch = Batch(obs=obs, action=action, reward=action[..., 0], next_obs=obs, terminal=torch.ones(1, n),
+                  weight=torch.ones(1, n), task=torch.zeros(1, n, dtype=torch.long))  # fmt: skip
+    chosen = {}
+    for actor in ("awr", "qmax"):
+        cfg = make_config("cpu", algorithm="iql", actor_hidden=(32,), critic_hidden=(32, 32), critic_lr=3e-3,
+                          actor_lr=3e-3, eval_episodes=0, iql_actor=actor, iql_temperature=0.1)  # fmt: skip
+        model = Agent(cfg, 3, ACT, 1, seeds=[2])
+        for _ in range(300):
+            model.update(batch)
+        chosen[actor] = model.act(obs[:, :1], batch.task[:, :1])[0, 0, 0].item()
+    assert chosen["qmax"] > chosen["awr"] + 0.2
