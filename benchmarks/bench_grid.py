@@ -78,7 +78,7 @@ def worker(args: argparse.Namespace) -> None:
         terminal=(torch.rand(runs, rows, generator=g) < 0.01).float(), weight=torch.rand(runs, rows, generator=g),
         task=torch.arange(tasks).repeat_interleave(per_task).expand(runs, rows).contiguous(),
     )  # fmt: skip
-    batch = Batch(**{n: getattr(batch, n).to(args.device) for n in Batch.__dataclass_fields__})
+    batch = batch.map(lambda v: v.to(args.device))
     model = Model(cfg, obs_dim, act_dim, tasks, n_runs=runs, seeds=list(range(runs)))
     start = time.perf_counter()
     for _ in range(args.warmup):

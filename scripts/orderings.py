@@ -14,7 +14,12 @@ with two 95% intervals:
   seeds: seed ``s`` of every policy starts from the same network initialisation and is evaluated
   from the same start states, so a seed's luck is partly shared.
 
-An ordering counts as resolved when the interval excludes 0. Prints a Markdown table.
+An ordering counts as resolved when the interval excludes 0. The pairs printed are one family of
+tests: each gets a p-value (the paired t-test where both policies have >= 2 common seeds, else
+Welch's) and the family is corrected by Holm's step-down method (familywise error 5%); the last
+column is the decision after the correction. A comparison with fewer than ``MIN_SEEDS`` seeds on
+either side (or in common, when paired) is never called resolved, whatever its interval.
+Prints a Markdown table.
 """
 
 from __future__ import annotations
@@ -29,6 +34,9 @@ import numpy as np
 import scipy.stats
 
 from train.report import mean_ci
+
+MIN_SEEDS = 4  # a paired interval from 3 seeds is not a resolution
+ALPHA = 0.05
 
 
 def load(paths: list[Path]) -> tuple[list[str], dict[str, dict]]:
@@ -90,16 +98,21 @@ def main() -> None:
             sys.exit(f"--pairs: policy {missing[0]!r} is in none of the comparison files ({', '.join(policies)})")
     rows = [difference(policies[a], policies[b], args.metric) for a, b in pairs]
     print(f"Score differences a - b ({args.metric}, points), 95% intervals:\n")
-    print("| a | b | seeds a / b | a - b | unpaired (Welch) | paired by seed | unpaired | paired |")
-    print("|---|---|---|---|---|---|---|---|")
+    holm(rows)
+    print("| a | b | seeds a / b | a - b | unpaired (Welch) | paired by seed | unpaired | paired "
+          "| p | Holm p | after Holm |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         if r["mean"] is None:
-            print(f"| {r['a']} | {r['b']} | {r['n_a']} / {r['n_b']} | - | - | - | - | - |")
+            print(f"| {r['a']} | {r['b']} | {r['n_a']} / {r['n_b']} | - | - | - | - | - | - | - | - |")
             continue
         p_cell = f"{r['paired']:+.1f} ± {r['paired_half']:.1f} (n={r['n_paired']})" if r["n_paired"] else "-"
         print(f"| {r['a']} | {r['b']} | {r['n_a']} / {r['n_b']} | {r['mean']:+.1f} | "
               f"± {r['half']:.1f} | {p_cell} | {verdict(r['mean'], r['half'])} | "
-              f"{verdict(r['paired'], r['paired_half']) if r['n_paired'] else 'not resolved'} |")
+              f"{verdict(r['paired'], r['paired_half']) if r['n_paired'] else 'not resolved'} | "
+              f"{r['p']:.3g} ({r['test']}) | {r['holm_p']:.3g} | {r['decision']} |")
+    print(f"\nHolm over {sum(r['mean'] is not None for r in rows)} comparisons, familywise {ALPHA:.0%}; "
+          f"fewer than {MIN_SEEDS} seeds: never resolved.")
     if args.plot is not None:
         plot(rows, args.metric, args.plot)
         print(f"\nplot: {args.plot}")
@@ -118,7 +131,42 @@ def difference(pa: dict, pb: dict, metric: str) -> dict:
     mean_p, half_p = mean_ci([100 * (sa[s] - sb[s]) for s in common])  # NaN half-width below two seeds
     if math.isfinite(half_p):
         row.update(paired=mean_p, paired_half=half_p, n_paired=len(common))
+    row["p"], row["test"], row["n_test"] = p_value(row, sa, sb)
     return row
+
+
+def p_value(row: dict, sa: dict[int, float], sb: dict[int, float]) -> tuple[float, str, int]:
+    """Two-sided p of ``a - b = 0``: paired t over the common seeds where there are >= 2, else
+    Welch's; returns (p, test name, seeds it rests on: the smallest side)."""
+    common = sorted(set(sa) & set(sb))
+    if len(common) >= 2:
+        diffs = np.array([sa[s] - sb[s] for s in common])
+        n, test = len(common), "paired"
+    else:
+        diffs, n, test = None, min(len(sa), len(sb)), "Welch"
+    if diffs is not None:
+        if np.ptp(diffs) == 0:  # no spread: t is infinite unless the difference is 0
+            return (1.0 if diffs[0] == 0 else 0.0), test, n
+        return float(scipy.stats.ttest_rel(list(diffs), [0.0] * n).pvalue), test, n
+    a, b = list(sa.values()), list(sb.values())
+    if np.var(a) + np.var(b) == 0:
+        return (1.0 if np.mean(a) == np.mean(b) else 0.0), test, n
+    return float(scipy.stats.ttest_ind(a, b, equal_var=False).pvalue), test, n
+
+
+def holm(rows: list[dict]) -> None:
+    """Holm-adjusted p-values and decisions for the rows that have a difference (in place)."""
+    tested = sorted((r for r in rows if r["mean"] is not None), key=lambda r: r["p"])
+    m, running = len(tested), 0.0
+    for i, r in enumerate(tested):
+        running = max(running, min(1.0, (m - i) * r["p"]))
+        r["holm_p"] = running
+        if r["n_test"] < MIN_SEEDS:
+            r["decision"] = f"too few seeds (< {MIN_SEEDS})"
+        elif running < ALPHA:
+            r["decision"] = "a > b" if r["mean"] > 0 else "a < b"
+        else:
+            r["decision"] = "not resolved"
 
 
 def plot(rows: list[dict], metric: str, path: Path) -> None:

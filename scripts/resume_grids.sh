@@ -4,8 +4,13 @@
 # checkpoint, so running this again after an interruption continues where the grids stopped.
 # A grid that is already running (same spec and run folder) is not started twice.
 #
-#   bash scripts/resume_grids.sh [main|mainweighted|pointmaze|table9|unlabeled|learned|pmlearned|pmrce|umlearned|umrce|cqlpeer|mwbudget|pmbudget|mwbudget32|pmbudget32 ...]
+#   bash scripts/resume_grids.sh [v4probe|main|mainweighted|pointmaze|table9|unlabeled|learned|pmlearned|pmrce|umlearned|umrce|cqlpeer|mwbudget|pmbudget|mwbudget32|pmbudget32 ...]
 #   (default: all but mwbudget32 and pmbudget32, the fp32 probes for CPUs without bf16 units)
+#
+# Meta-World: the results/v3 grids ran on the scripted stand-in data, which is now
+# specs/metaworld_door_drawer_scripted.yaml (main, mainweighted and the budget probes point at it);
+# table9 and learned resume on their specs' current data (the online learner's), in v4 folders.
+# The v3 runs of those two are reproduced from commit cbd74ab, the last before the data changed.
 #
 # Logs: runs/logs/<grid>.log. Then collect the small files into results/ with
 #   python scripts/collect_results.py runs/compare/<folder> results/<version>/<name>
@@ -15,13 +20,20 @@ mkdir -p runs/logs
 CONFIG=experiments/learner/iql_grid.yaml
 
 declare -A SPEC POLICIES SEEDS RUN_DIR EXTRA NICE CONF
+# The paper-way data (issue 28): No Sharing and Sharing All first, before any other policy,
+# 2 seeds as one ensemble.
+SPEC[v4probe]=specs/metaworld_door_drawer.yaml
+POLICIES[v4probe]=none,all
+SEEDS[v4probe]=2
+RUN_DIR[v4probe]=runs/compare/v4-iql/metaworld-door-drawer
+EXTRA[v4probe]="--ensemble 2"
 # The five main Meta-World policies as two processes on disjoint runs of one run dir (one core
 # each): the policies without rescoring, and the two weighted by the critic.
-SPEC[main]=specs/metaworld_door_drawer.yaml
+SPEC[main]=specs/metaworld_door_drawer_scripted.yaml
 POLICIES[main]=none,all,uds
 SEEDS[main]=10
 RUN_DIR[main]=runs/compare/v3b-iql/metaworld-door-drawer
-SPEC[mainweighted]=specs/metaworld_door_drawer.yaml
+SPEC[mainweighted]=specs/metaworld_door_drawer_scripted.yaml
 POLICIES[mainweighted]=cds,cuds
 SEEDS[mainweighted]=10
 RUN_DIR[mainweighted]=runs/compare/v3b-iql/metaworld-door-drawer
@@ -32,7 +44,7 @@ RUN_DIR[pointmaze]=runs/compare/v3-iql/pointmaze-medium-3goals
 SPEC[table9]=specs/metaworld_door_open_limited.yaml
 POLICIES[table9]=none,uds,cuds
 SEEDS[table9]=3
-RUN_DIR[table9]=runs/compare/v3-iql/metaworld-door-open-limited
+RUN_DIR[table9]=runs/compare/v4-iql/metaworld-door-open-limited
 NICE[table9]=10
 SPEC[unlabeled]=specs/pointmaze_medium_unlabeled.yaml
 POLICIES[unlabeled]=none,all,uds,cds,cuds,reward_predictor
@@ -49,7 +61,7 @@ SPEC[learned]=specs/metaworld_door_drawer_learned.yaml
 POLICIES[learned]=reward_predictor,vice
 SEEDS[learned]=10  # the main grid's seeds, so that every seed of it has a baseline to pair with
 NICE[learned]=19
-RUN_DIR[learned]=runs/compare/v3-iql/metaworld-door-drawer-learned
+RUN_DIR[learned]=runs/compare/v4-iql/metaworld-door-drawer-learned
 SPEC[pmlearned]=specs/pointmaze_medium_learned.yaml
 POLICIES[pmlearned]=reward_predictor,vice
 SEEDS[pmlearned]=3
@@ -74,7 +86,7 @@ EXTRA[umrce]="--ensemble 3"
 # Budget probes of the learner protocol (issue 16): No Sharing and Sharing All only, the grid
 # config at 50k updates instead of 20k (score: the evaluations at 40k, 45k and 50k), lowest
 # priority so that they take the cores the comparison grids leave.
-SPEC[mwbudget]=specs/metaworld_door_drawer.yaml
+SPEC[mwbudget]=specs/metaworld_door_drawer_scripted.yaml
 POLICIES[mwbudget]=none,all
 SEEDS[mwbudget]=3
 RUN_DIR[mwbudget]=runs/learner/budget-50k/metaworld-door-drawer
@@ -89,7 +101,7 @@ NICE[pmbudget]=19
 # The same probes on a CPU without bf16 matrix units (bf16 there runs at a tenth of fp32's
 # speed): one or two seeds of the policy each unmet target is about, fp32
 # (iql_grid_fp32.yaml), one core each.
-SPEC[mwbudget32]=specs/metaworld_door_drawer.yaml
+SPEC[mwbudget32]=specs/metaworld_door_drawer_scripted.yaml
 POLICIES[mwbudget32]=none
 SEEDS[mwbudget32]=2
 RUN_DIR[mwbudget32]=runs/learner/budget-50k-fp32/metaworld-door-drawer
@@ -103,7 +115,7 @@ CONF[pmbudget32]=experiments/learner/iql_grid_fp32.yaml
 EXTRA[pmbudget32]="--steps 50000"
 
 grids=("$@")
-[ ${#grids[@]} -eq 0 ] && grids=(main mainweighted pointmaze table9 unlabeled learned pmlearned pmrce umlearned umrce cqlpeer mwbudget pmbudget)
+[ ${#grids[@]} -eq 0 ] && grids=(v4probe main mainweighted pointmaze table9 unlabeled learned pmlearned pmrce umlearned umrce cqlpeer mwbudget pmbudget)
 for g in "${grids[@]}"; do
   if [ -z "${SPEC[$g]:-}" ]; then
     echo "unknown grid '$g' (expected: ${!SPEC[*]})" >&2

@@ -169,8 +169,9 @@ def _train(out: Path, jobs: list[Job], config: TrainConfig, resume: bool, progre
         raise TrainError(f"runs are at different steps ({listed}); "
                          "resume the runs that are behind to a common step first")
     runs = _make_runs(out, jobs, config, states, hooks)
-    for run in runs:
+    for run, state in zip(runs, states, strict=True):
         run.folder.prepare(out, run.job.policy)
+        run.folder.record_provenance(int(state["step"]) if state else 0)
         save_config(run.cfg, run.folder.path / "config.json")
     return Trainer(config, runs, progress).run()
 

@@ -4,7 +4,7 @@ and the tanh-Gaussian sample. Every function is pure and returns one value per r
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import torch
@@ -36,13 +36,13 @@ class Batch:
 
         return Batch(**{n: stacked(n) for n in Batch.__dataclass_fields__})
 
+    def map(self, fn: Callable[[Tensor], Tensor]) -> Batch:
+        """A batch of ``fn`` applied to every field that is set (``shared`` may be None)."""
+        return Batch(**{n: None if (v := getattr(self, n)) is None else fn(v) for n in Batch.__dataclass_fields__})
+
     def select(self, runs: slice) -> Batch:
         """The rows of some runs (views)."""
-        def part(name: str) -> Tensor | None:
-            value = getattr(self, name)
-            return None if value is None else value[runs]
-
-        return Batch(**{n: part(n) for n in Batch.__dataclass_fields__})
+        return self.map(lambda v: v[runs])
 
 
 def td_target(

@@ -109,7 +109,23 @@ def collect(out: Path, runs: Sequence[RunRef], steps: int) -> dict[str, Any]:
         entry["curve"] = _curve(finished.get(policy, []), steps)
         entry["diagnostics"] = _diagnostics(finished.get(policy, []), steps)
         result["policies"][policy] = entry
+    result["provenance"] = _provenance([run for group in finished.values() for run in group])
     return result
+
+
+def _provenance(runs: Sequence[RunRef]) -> dict[str, Any]:
+    """The commits the finished runs ran with (``provenance.json``); a grid spanning several says so."""
+    commits: set[str] = set()
+    unrecorded = 0
+    for run in runs:
+        try:
+            entries = json.loads((run.run_dir / "provenance.json").read_text())
+        except (OSError, ValueError):
+            unrecorded += 1
+            continue
+        for e in entries:
+            commits.add(f"{e.get('commit') or 'unknown'}{' (with changes)' if e.get('dirty') else ''}")
+    return {"commits": sorted(commits), "spans_commits": len(commits) > 1, "runs_without_record": unrecorded}
 
 
 def _curve(runs: Sequence[RunRef], steps: int) -> list[dict[str, Any]]:
@@ -297,6 +313,12 @@ def _markdown(result: dict[str, Any], meta: dict[str, Any]) -> str:
             at = {p["step"]: p for p in entry.get("curve") or []}
             cells = [f"{100 * at[s]['mean']:.1f}" if s in at else "-" for s in curve_steps]
             lines.append(f"| {entry['name']} | " + " | ".join(cells) + " |")
+    prov = result.get("provenance") or {}
+    if prov.get("commits") or prov.get("runs_without_record"):
+        spans = "spans several commits" if prov.get("spans_commits") else "ran at one commit"
+        lines += ["", f"Provenance: the grid {spans}: {', '.join(prov.get('commits') or ['-'])}"
+                  + (f"; {prov['runs_without_record']} runs have no provenance.json (trained before it "
+                     "was recorded)" if prov.get("runs_without_record") else "") + "."]
     lines += ["", "Command and budget:", "", "```", str(meta.get("command", "")), "```", "",
               "```json", json.dumps(meta.get("config", {}), indent=1), "```", ""]
     return "\n".join(lines)

@@ -7,6 +7,8 @@ Layout::
     RUN_DIR/checkpoint.pt    latest checkpoint (model, optimiser, RNG states, step, round)
     RUN_DIR/metrics.jsonl    one JSON object per line: training rows and evaluation rows
     RUN_DIR/eval.json        latest evaluation: success per task and average
+    RUN_DIR/provenance.json  the code each stretch of the run ran with: from which step, the git
+                             commit of the package (and whether its tree had changes), versions
     RUN_DIR/critic/          critic artifact (critic.pt + critic.json), see docs/CONTRACTS.md
     RUN_DIR/rounds/          CUDS/CDS weight rounds of this run (rescoring runs only)
     RUN_DIR/curves.png       losses and success curves
@@ -17,7 +19,10 @@ written under a temp name and renamed when complete (:func:`atomic_write_bytes`)
 
 from __future__ import annotations
 
+import functools
 import json
+import subprocess
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -41,6 +46,33 @@ def atomic_write_text(path: Path, text: str) -> None:
 def write_json(path: Path, obj: Any) -> None:
     """Indented JSON, atomically."""
     atomic_write_text(path, json.dumps(obj, indent=2) + "\n")
+
+
+@functools.cache
+def provenance() -> dict[str, Any]:
+    """The code this process runs: the package's git commit (None outside a git checkout), whether
+    tracked files differ from it, and the versions of relabel, torch and Python."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    import torch
+
+    source = Path(__file__).resolve().parent
+
+    def git(*args: str) -> str | None:
+        try:
+            done = subprocess.run(["git", "-C", str(source), *args], capture_output=True, text=True, timeout=10)
+        except (OSError, subprocess.SubprocessError):
+            return None
+        return done.stdout.strip() if done.returncode == 0 else None
+
+    try:
+        package = version("relabel")
+    except PackageNotFoundError:
+        package = None
+    commit = git("rev-parse", "HEAD")
+    status = git("status", "--porcelain", "--untracked-files=no") if commit else None
+    return {"commit": commit, "dirty": bool(status), "relabel": package, "torch": torch.__version__,
+            "python": sys.version.split()[0]}
 
 
 @dataclass(frozen=True)
@@ -73,6 +105,18 @@ class RunDir:
             raise TrainError(f"{self.path}: run folder is a file")
         self.path.mkdir(parents=True, exist_ok=True)
         write_json(self.path / "run.json", {"out_dir": str(Path(out_dir).resolve()), "policy": policy})
+
+    def record_provenance(self, step: int) -> None:
+        """Append this process's :func:`provenance` from ``step`` on (unless it is the last one's)."""
+        path = self.path / "provenance.json"
+        try:
+            entries = json.loads(path.read_text()) if path.is_file() else []
+        except (OSError, ValueError):
+            entries = []
+        entries = [e for e in entries if isinstance(e, dict) and int(e.get("step", 0)) <= step]
+        now = provenance()
+        if not entries or {k: entries[-1].get(k) for k in now} != now:
+            write_json(path, [*entries, {"step": step, **now}])
 
     def append_metrics(self, row: dict[str, Any]) -> None:
         """Append one row to metrics.jsonl."""

@@ -79,8 +79,7 @@ def test_changing_one_runs_data_changes_only_that_run(gen, algorithm):
     cfg = small_config(algorithm=algorithm)
     a, b = Agent(cfg, OBS, ACT, TASKS, n_runs=3), Agent(cfg, OBS, ACT, TASKS, n_runs=3)
     batch = random_batch(gen, 3, 12)
-    other = Batch(**{n: None if getattr(batch, n) is None else getattr(batch, n).clone()
-                     for n in Batch.__dataclass_fields__})
+    other = batch.map(torch.clone)
     other.reward[1] += 1.0
     for _ in range(3):
         a.update(batch)

@@ -94,6 +94,13 @@ def test_compare_writes_all_outputs_matching_runs(tiny_spec, tmp_path):
         finals = [json.loads((root / policy / f"seed{s}" / "eval.json").read_text())["average"] for s in (0, 1)]
         assert last["mean"] == pytest.approx(np.mean(finals))
     assert "Average success (%) at each evaluation" in (root / "comparison.md").read_text()
+    from train.rundir import provenance
+
+    for policy in POLICIES:  # every run records the code it ran with; the grid says whether it spans commits
+        entries = json.loads((root / policy / "seed0" / "provenance.json").read_text())
+        assert entries[0]["step"] == 0 and entries[0]["commit"] == provenance()["commit"]
+    assert doc["provenance"]["spans_commits"] is False and doc["provenance"]["runs_without_record"] == 0
+    assert "Provenance: the grid ran at one commit" in md
 
 
 def test_resumed_compare_reruns_nothing(tiny_spec, tmp_path, monkeypatch):

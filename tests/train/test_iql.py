@@ -88,7 +88,7 @@ def test_iql_learns_and_ranks_rewarded_transitions_above_unrewarded(gen):
     rewarded = reward[0].bool()
     assert q[rewarded].min() > q[~rewarded].max() - 0.2
     assert q[rewarded].mean() - q[~rewarded].mean() > 0.7
-    halved = Batch(**{k: getattr(batch, k) for k in Batch.__dataclass_fields__})
+    halved = batch.map(lambda v: v)
     halved.weight = torch.full((1, n), 0.5)
     full, half = Agent(cfg, 3, ACT, 1), Agent(cfg, 3, ACT, 1)
     full.load_state_dict(model.state_dict())
@@ -128,7 +128,7 @@ def test_only_awr_imitates_the_actions_of_shared_rows(gen, actor, imitates_share
     cfg = make_config("cpu", algorithm="iql", actor_hidden=(16,), critic_hidden=(16,), eval_episodes=0,
                       iql_actor=actor)  # fmt: skip
     batch = _shared_batch(gen)
-    moved = Batch(**{k: getattr(batch, k) for k in Batch.__dataclass_fields__})
+    moved = batch.map(lambda v: v)
     moved.action = batch.action.clone()
     moved.action[:, 16:] = -batch.action[:, 16:]  # other actions on the shared rows only
 

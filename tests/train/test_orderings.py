@@ -48,3 +48,29 @@ def test_pairs_only_common_seeds_and_rejects_unknown_policy(tmp_path: Path) -> N
     assert "(n=2)" in out.stdout
     bad = _run(str(one), "--pairs", "a:zzz")
     assert bad.returncode != 0 and "'zzz'" in bad.stderr
+
+
+def test_holm_corrects_the_family_and_three_seeds_never_resolve(tmp_path: Path) -> None:
+    rng = __import__("numpy").random.default_rng(0)
+    base = list(rng.uniform(0.2, 0.6, 6))
+    policies = {
+        "b": _entry("B", base),
+        "big": _entry("Big", [x + 0.30 + 0.01 * i for i, x in enumerate(base)]),  # clearly above
+        "small": _entry("Small", [x + 0.02 + (0.04 if i % 2 else -0.03) for i, x in enumerate(base)]),
+        "three": _entry("Three", [x + 0.3 for x in base[:3]], seeds=[0, 1, 2]),
+    }
+    doc = _write(tmp_path / "c.json", policies)
+    out = _run(str(doc), "--pairs", "big:b,small:b,three:b")
+    assert out.returncode == 0, out.stderr
+    rows = {line.split("|")[1].strip(): [c.strip() for c in line.strip("|").split("|")]
+            for line in out.stdout.splitlines() if line.startswith("| ") and "---" not in line and "| a |" not in line}
+    p = {k: float(v[8].split()[0]) for k, v in rows.items()}
+    holm = {k: float(v[9]) for k, v in rows.items()}
+    ordered = sorted(p, key=p.get)
+    # Holm: the smallest p times 3, the next times 2 (monotone), the largest times 1
+    assert holm[ordered[0]] == __import__("pytest").approx(min(1, 3 * p[ordered[0]]), rel=1e-2)
+    assert holm[ordered[1]] >= holm[ordered[0]]
+    assert all(holm[k] >= p[k] for k in p)
+    assert rows["Big"][10] == "a > b"
+    assert rows["Three"][10].startswith("too few seeds")  # 3 paired seeds: never resolved
+    assert "Holm over 3 comparisons" in out.stdout

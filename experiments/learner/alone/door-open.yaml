@@ -1,11 +1,11 @@
-# door-open alone: the door-open task of specs/metaworld_door_drawer.yaml (the same 152k medium rows, the same
+# door-open alone: the door-open task of specs/metaworld_door_drawer_scripted.yaml (the same 152k scripted-mix rows, the same
 # scene and evaluation) as a one-task spec, for the like-for-like check against d3rlpy's IQL, which
 # benchmarks/peers/peer_d3rlpy.py trains on this task's rows of the four-task export.
 name: metaworld-door-open-alone
 tasks:
   - name: door-open
     source: {kind: generate, generator: metaworld-door-drawer,
-             params: {task: door-open, quality: medium, transitions: 152000, seed: 0}}
+             params: {task: door-open, quality: scripted-mix, transitions: 152000, seed: 0}}
 reward: {kind: from_source}
 split: {kind: per_source}
 sharing:
