@@ -168,7 +168,7 @@ def test_interrupted_generation_leaves_nothing_complete(tmp_path, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         cache.ensure_dataset("pointmaze", params, progress=False)
     assert cache.dataset_path_if_cached("pointmaze", params) is None
-    assert list((tmp_path / "cache").iterdir()) == []
+    assert [p.name for p in (tmp_path / "cache").iterdir()] == [".locks"]  # lock files only
 
 
 @pytest.mark.parametrize("generator, params, message", [

@@ -9,8 +9,10 @@ Layout under the cache root (``$RELABEL_CACHE`` or ``~/.cache/relabel``)::
                                           the next generation removes it once <pid> is dead)
     .<generator>-<key>.resume/            checkpoints of a resumable generation (the online
                                           collector's); removed once the entry is complete
-    .<generator>-<key>.lock               held while one process generates the entry; another
-                                          process asking for it waits, then reads the entry
+    .locks/<generator>-<key>              held while one process generates the entry; another
+                                          process asking for it waits, then reads the entry (lock
+                                          files stay: removing one under a waiter would let a third
+                                          process lock a new file beside it)
 
 ``key`` hashes the generator name, its normalised parameters (defaults filled in, sorted) and
 the generator's version, so changing how a generator works changes every key it makes.
@@ -175,8 +177,8 @@ def ensure_dataset(
     cached = _entry_dataset(entry)
     if cached is not None:
         return cached
-    root.mkdir(parents=True, exist_ok=True)
-    with _entry_lock(root / f".{entry.name}.lock"):
+    (root / ".locks").mkdir(parents=True, exist_ok=True)
+    with _entry_lock(root / ".locks" / entry.name):
         cached = _entry_dataset(entry)  # made by another process while this one waited
         if cached is not None:
             return cached
