@@ -119,6 +119,15 @@ class ShareUDS(PolicyModel):
     kind: Literal["uds"]
 
 
+class ShareFiltered(PolicyModel):
+    """An oracle diagnostic (the paper's Table 6): the rows of ``uds`` (minimum reward), with the
+    shared rows subsampled so that a share ``success_rate`` of them truly solve the task."""
+
+    kind: Literal["uds_filtered"]
+    success_rate: float = Field(ge=0, le=1)
+    seed: int = Field(default=0, ge=0, le=2**62)
+
+
 class ShareRCE(PolicyModel):
     """The rows of ``uds`` (minimum reward on shared rows), for the trainer's RCE objective, which
     reads a row's reward only to find the task's own success examples (reward 1)."""
@@ -197,6 +206,45 @@ def share_uds(ctx: Context, task: int, params: Any = None) -> TaskPlan:
     otherwise the environment's own terminals are kept.
     """
     own, others = _own_and_others(ctx, task)
+    rewards = np.full(len(others), ctx.reward_min[task], dtype=np.float32)
+    terminals = np.zeros(len(others), bool) if ctx.success_terminates else ctx.terminals[others]
+    return _plan(ctx, own, others, rewards, terminals)
+
+
+def filtered_rows(successes: np.ndarray, rate: float, rng: np.random.Generator) -> np.ndarray:
+    """The most rows (indices into ``successes``, in order) whose share of successes is ``rate``.
+
+    Every row of the kind in short supply is kept and the other kind is drawn without
+    replacement (``rng``): with ``s`` successes and ``f`` failures, ``round(rate/(1-rate) f)``
+    successes and all failures, or all successes and ``round((1-rate)/rate s)`` failures.
+    """
+    win, lose = np.flatnonzero(successes), np.flatnonzero(~successes)
+    if rate >= 1.0:
+        keep_win, keep_lose = len(win), 0
+    elif rate <= 0.0:
+        keep_win, keep_lose = 0, len(lose)
+    elif len(win) >= rate * (len(win) + len(lose)):  # successes to spare: keep every failure
+        keep_win, keep_lose = min(len(win), round(rate / (1 - rate) * len(lose))), len(lose)
+    else:  # failures to spare: keep every success
+        keep_win, keep_lose = len(win), min(len(lose), round((1 - rate) / rate * len(win)))
+    picked = np.concatenate([rng.choice(win, keep_win, replace=False), rng.choice(lose, keep_lose, replace=False)])
+    return np.sort(picked)
+
+
+def share_filtered(ctx: Context, task: int, params: Any) -> TaskPlan:
+    """UDS on shared rows subsampled by the oracle to ``params.success_rate`` true success."""
+    if ctx.oracle is None:
+        raise SourceError("policy 'uds_filtered' needs oracle rewards, and the source has none")
+    own, others = _own_and_others(ctx, task)
+    successes = ctx.oracle[others, task] > 0
+    if params.success_rate > 0 and not successes.any():
+        raise SourceError(f"policy 'uds_filtered': no row shared to task {task} is a success, so its "
+                          f"shared data cannot reach success_rate {params.success_rate}")
+    if params.success_rate < 1 and successes.all():
+        raise SourceError(f"policy 'uds_filtered': every row shared to task {task} is a success, so its "
+                          f"shared data cannot reach success_rate {params.success_rate}")
+    rng = np.random.default_rng([params.seed, task])
+    others = others[filtered_rows(successes, params.success_rate, rng)]
     rewards = np.full(len(others), ctx.reward_min[task], dtype=np.float32)
     terminals = np.zeros(len(others), bool) if ctx.success_terminates else ctx.terminals[others]
     return _plan(ctx, own, others, rewards, terminals)

@@ -33,10 +33,12 @@ from relabel.policies import (
     ShareAll,
     ShareCDS,
     ShareCUDS,
+    ShareFiltered,
     ShareRCE,
     ShareUDS,
     TaskPlan,
     share_all,
+    share_filtered,
     share_none,
     share_uds,
 )
@@ -75,6 +77,8 @@ def _entries() -> list[PolicyKind]:
         PolicyKind("uds", ShareUDS, share_uds, "UDS"),
         PolicyKind("cds", ShareCDS, share_all, "CDS", reads_oracle=True, **critic),  # type: ignore[arg-type]
         PolicyKind("cuds", ShareCUDS, share_uds, "CUDS", **critic),  # type: ignore[arg-type]
+        # An oracle diagnostic (Table 6): UDS with the shared rows filtered to a true success rate.
+        PolicyKind("uds_filtered", ShareFiltered, share_filtered, "UDS (oracle-filtered)", reads_oracle=True),
         PolicyKind("reward_predictor", RewardPredictor, share_predicted, "Reward Predictor", needs_model=True),
         PolicyKind("vice", Vice, share_vice, "VICE", rescored=True, round_columns=("reward",), round_input="actions"),
         # RCE learns from success examples, not rewards: the data of UDS, trained with train/rce.py.

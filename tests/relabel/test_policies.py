@@ -101,3 +101,38 @@ def test_uds_ignores_oracle_labels(seed, other):
             a, b = plan_task(kind, ctx, task), plan_task(kind, changed, task)
             for field in ("rows", "rewards", "terminals", "weights", "shared", "source_tasks"):
                 assert np.array_equal(getattr(a, field), getattr(b, field))
+
+
+@given(seed=st.integers(0, 10_000), rate=st.sampled_from([0.0, 0.05, 0.5, 0.9, 1.0]), task=st.integers(0, 2))
+@settings(max_examples=40, deadline=None)
+def test_uds_filtered_shares_rows_at_the_target_true_success(seed, rate, task):
+    from relabel.policies import ShareFiltered
+
+    ctx = make_context(seed, n=600)
+    params = ShareFiltered(kind="uds_filtered", success_rate=rate, seed=seed)
+    plan = plan_task("uds_filtered", ctx, task, params)
+    uds = plan_task("uds", ctx, task)
+    own = int((ctx.tasks == task).sum())
+    shared = plan.rows[own:]
+    assert set(shared) <= set(uds.rows[own:]) and np.all(np.diff(shared) > 0)  # a subset, in order
+    assert (plan.rewards[own:] == ctx.reward_min[task]).all()  # UDS labels, never the oracle's
+    wins = ctx.oracle[shared, task] > 0
+    n_win, n_lose = int(wins.sum()), int((~wins).sum())
+    all_win = int((ctx.oracle[uds.rows[own:], task] > 0).sum())
+    all_lose = len(uds.rows) - own - all_win
+    assert n_win == all_win or n_lose == all_lose  # the scarcer kind is kept whole
+    assert abs(n_win - rate * len(shared)) <= 1.0  # the target share, up to rounding
+    again = plan_task("uds_filtered", ctx, task, params)
+    assert np.array_equal(again.rows, plan.rows)
+
+
+def test_uds_filtered_needs_the_oracle_and_a_reachable_rate():
+    from relabel.policies import ShareFiltered
+
+    ctx = make_context(0)
+    no_oracle = Context(ctx.tasks, ctx.rewards, ctx.terminals, None, True, ctx.reward_min)
+    with pytest.raises(SourceError, match="needs oracle rewards"):
+        plan_task("uds_filtered", no_oracle, 0, ShareFiltered(kind="uds_filtered", success_rate=0.5))
+    never = Context(ctx.tasks, ctx.rewards, ctx.terminals, np.zeros_like(ctx.oracle), True, ctx.reward_min)
+    with pytest.raises(SourceError, match="cannot reach success_rate 0.5"):
+        plan_task("uds_filtered", never, 0, ShareFiltered(kind="uds_filtered", success_rate=0.5))

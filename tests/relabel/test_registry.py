@@ -21,7 +21,8 @@ def spec_with(sharing: list[dict]) -> dict:
 
 
 def test_every_registered_kind_is_a_spec_policy_with_its_params_model():
-    spec = parse_spec(spec_with([{"kind": k} for k in POLICY_KINDS]))
+    required = {"uds_filtered": {"success_rate": 0.5}}  # parameters without a default
+    spec = parse_spec(spec_with([{"kind": k, **required.get(k, {})} for k in POLICY_KINDS]))
     for p in spec.sharing:
         assert type(p) is REGISTRY[p.kind].params
 
