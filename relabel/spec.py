@@ -8,6 +8,7 @@ data, and raises :class:`relabel.errors.SpecError` as ``FILE: field.path: what i
 
 from __future__ import annotations
 
+import difflib
 import hashlib
 import json
 import math
@@ -376,11 +377,31 @@ def parse_spec(data: Any, path: str = "<spec>") -> Spec:
     except RecursionError:
         raise SpecError(path, "", "nested too deeply to be a spec") from None
     except ValidationError as exc:
-        err = exc.errors()[0]
+        errors = exc.errors()
+        typo = _misspelt(errors)
+        if typo is not None:
+            extra, meant = typo
+            where = _field_path(tuple(extra["loc"]))
+            raise SpecError(path, where, f"unknown field (did you mean {meant!r}?)") from None
+        err = errors[0]
         cause = err.get("ctx", {}).get("error")
         if isinstance(cause, _FieldError):
             raise SpecError(path, cause.field, cause.message) from None
         raise SpecError(path, _field_path(tuple(err["loc"])), _message(err)) from None
+
+
+def _misspelt(errors: list[Any]) -> tuple[Any, str] | None:
+    """An unknown field beside a missing one of a close name (``radus`` for ``radius``): the
+    misspelling, and the name it stands for; None when no such pair is among ``errors``."""
+    extras = [e for e in errors if e["type"] == "extra_forbidden" and e["loc"] and isinstance(e["loc"][-1], str)]
+    for err in errors:
+        if err["type"] != "missing" or not err["loc"] or not isinstance(err["loc"][-1], str):
+            continue
+        for extra in extras:
+            if tuple(extra["loc"][:-1]) == tuple(err["loc"][:-1]) and difflib.get_close_matches(
+                    extra["loc"][-1], [err["loc"][-1]], n=1, cutoff=0.6):
+                return extra, err["loc"][-1]
+    return None
 
 
 def load_spec(path: str | Path) -> Spec:
