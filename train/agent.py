@@ -22,6 +22,8 @@ from __future__ import annotations
 import contextlib
 import copy
 import math
+import sys
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, cast
@@ -36,6 +38,37 @@ from train.losses import Batch, clip_targets, squashed_sample
 from train.networks import ALL, StackedMLP
 
 LossFn = Callable[[Any, Batch, tuple[Tensor, ...]], tuple[Tensor, dict[str, Tensor]]]
+_SAID: set[tuple[str, str]] = set()  # (requested, resolved) lines already printed by this process
+
+
+def bf16_units(device: torch.device) -> str | None:
+    """What runs bf16 matmuls natively on ``device`` ("CUDA", "AMX", "AVX512-BF16"), or None."""
+    if device.type == "cuda":
+        return "CUDA"
+    if device.type == "cpu":
+        if torch.cpu._is_amx_tile_supported():
+            return "AMX"
+        if torch.cpu._is_avx512_bf16_supported():
+            return "AVX512-BF16"
+    return None
+
+
+def resolve_precision(requested: str, device: torch.device) -> str:
+    """The precision a run uses: ``auto`` becomes bf16 where :func:`bf16_units` finds native bf16,
+    else fp32 (said once per process on stderr); an explicit bf16 on a CPU without it warns once."""
+    units = bf16_units(device)
+    resolved = ("bf16" if units else "fp32") if requested == "auto" else requested
+    key = (requested, resolved)
+    if key not in _SAID:
+        _SAID.add(key)
+        if requested == "auto":
+            why = f"{device.type} with {units}" if units else f"{device.type} without bf16 units (no AMX or AVX512-BF16)"
+            print(f"precision auto: {resolved} ({why})", file=sys.stderr)
+        elif requested == "bf16" and units is None:
+            warnings.warn(f"precision bf16 on a {device.type} without bf16 units (no AMX or AVX512-BF16): there bf16 is "
+                          "emulated, measured at 0.11x fp32's speed (README, Performance); precision auto picks fp32",
+                          stacklevel=2)
+    return resolved
 
 
 @dataclass(frozen=True)
@@ -89,6 +122,7 @@ class Agent:
         if len(self.seeds) != n_runs:
             raise ValueError(f"need {n_runs} seeds, got {len(self.seeds)}")
         self.device = torch.device(device if device is not None else cfg.device)
+        self.precision = resolve_precision(cfg.precision, self.device)
         self.target_entropy = float(cfg.target_entropy) if cfg.target_entropy is not None else -float(act_dim)
         dx, ln = obs_dim + n_tasks, cfg.layer_norm
         self.nets = nn.ModuleDict(
@@ -142,7 +176,7 @@ class Agent:
     # -- network passes used by the losses (fp32 results) -----------------------------------
 
     def _autocast(self) -> contextlib.AbstractContextManager[Any]:
-        if self.cfg.precision == "bf16":
+        if self.precision == "bf16":
             return torch.autocast(self.device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
 

@@ -17,7 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from train.rundir import atomic_write_text
 
-Precision = Literal["fp32", "bf16"]
+Precision = Literal["auto", "fp32", "bf16"]
 Algorithm = Literal["cql", "iql", "rce"]
 IQLActor = Literal["awr", "qmax"]
 
@@ -129,9 +129,10 @@ class TrainConfig(BaseModel):
     """Seed of network initialisation, batch sampling and action noise."""
     device: str = "cpu"
     """Torch device, ``cpu`` or ``cuda`` (``cuda:N``)."""
-    precision: Precision = "fp32"
-    """``fp32``, or ``bf16``: matmuls under autocast, fp32 weights, optimiser state and losses.
-    bf16 wins at the paper shape (3x256, >= 1k rows) and loses at tiny shapes (README, Performance)."""
+    precision: Precision = "auto"
+    """``auto`` (bf16 where the hardware runs it faster than fp32: CUDA, or a CPU with AMX or AVX512-BF16
+    units; fp32 elsewhere, where bf16 is emulated and measured at 0.11x fp32), ``fp32``, or ``bf16``:
+    matmuls under autocast, fp32 weights, optimiser state and losses (README, Performance)."""
     compile: bool = False
     """torch.compile the loss computation (forward and backward) of an update."""
 

@@ -10,7 +10,9 @@ iql_expectile: 0.7
 iql_temperature: 3.0
 target_clip: true
 layer_norm: false
-precision: bf16
+# auto: bf16 on CUDA and on CPUs with bf16 units (where the grids ran bf16), fp32 elsewhere (bf16 is
+# emulated there, 0.11x fp32); an execution setting the trainer resumes across.
+precision: auto
 # compile changes no learning setting (the trainer resumes across it): on for seeds started from
 # 2026-12-15, after `benchmarks/bench_grid.py --shape iql-grid --runs 5` timed bf16 + compile at
 # 1.50x bf16 for this config's update (earlier seeds ran without it).

@@ -167,4 +167,4 @@ def tiny_config(base: dict, **changes):
     """A ``cpu``-profile config from ``base`` (e.g. :data:`TINY_TRAINER` plus steps) and changes."""
     from train.config import make_config
 
-    return make_config("cpu", **{**base, **changes})
+    return make_config("cpu", **{"precision": "fp32", **base, **changes})

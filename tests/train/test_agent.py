@@ -22,7 +22,7 @@ def gen() -> torch.Generator:
 
 def small_config(**changes):
     base = dict(actor_hidden=(32, 32), critic_hidden=(32, 32), n_sampled_actions=4, batch_per_task=8, eval_episodes=0)
-    return make_config("cpu", **{**base, **changes})
+    return make_config("cpu", **{"precision": "fp32", **base, **changes})
 
 
 def random_batch(g: torch.Generator, runs: int, rows: int) -> Batch:
@@ -173,3 +173,28 @@ def test_compiled_update_equals_eager(gen):
         want, got = eager.update(batch), compiled.update(batch)
         for key in want:
             torch.testing.assert_close(got[key], want[key], rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize(("units", "requested", "resolved"), [
+    ("AMX", "auto", "bf16"), ("AVX512-BF16", "auto", "bf16"), (None, "auto", "fp32"),
+    (None, "fp32", "fp32"), ("AMX", "fp32", "fp32"), (None, "bf16", "bf16")])
+def test_precision_auto_follows_the_hardware(monkeypatch, capsys, units, requested, resolved):
+    from train import agent as agent_module
+
+    monkeypatch.setattr(agent_module, "_SAID", set())
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: units == "AMX")
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: units == "AVX512-BF16")
+    if requested == "bf16" and units is None:
+        with pytest.warns(UserWarning, match="without bf16 units .* 0.11x fp32"):
+            got = agent_module.resolve_precision(requested, torch.device("cpu"))
+    else:
+        got = agent_module.resolve_precision(requested, torch.device("cpu"))
+    assert got == resolved
+    err = capsys.readouterr().err
+    if requested == "auto":
+        assert err.count("precision auto: ") == 1 and resolved in err
+        agent_module.resolve_precision(requested, torch.device("cpu"))  # said once per process
+        assert capsys.readouterr().err == ""
+    assert agent_module.resolve_precision("auto", torch.device("cuda")) == "bf16"
+    model = Agent(small_config(precision=requested), OBS, ACT, TASKS)
+    assert model.precision == resolved

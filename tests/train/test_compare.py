@@ -43,7 +43,7 @@ def tiny_config(**changes):
     base = dict(actor_hidden=(16, 16), critic_hidden=(16, 16), batch_per_task=8, n_sampled_actions=2,
                 steps=20, log_every=10, eval_every=0, eval_episodes=3, checkpoint_every=10,
                 rescore_every=10)
-    return make_config("cpu", **{**base, **changes})
+    return make_config("cpu", **{"precision": "fp32", **base, **changes})
 
 
 def test_compare_writes_all_outputs_matching_runs(tiny_spec, tmp_path):

@@ -30,7 +30,7 @@ def tiny_config(**changes):
     base = dict(steps=40, batch_per_task=16, actor_hidden=(16, 16), critic_hidden=(16, 16),
                 n_sampled_actions=2, log_every=10, eval_every=0, eval_episodes=0,
                 checkpoint_every=20, rescore_every=15)
-    return make_config("cpu", **{**base, **changes})
+    return make_config("cpu", **{"precision": "fp32", **base, **changes})
 
 
 @pytest.mark.parametrize("algorithm", ["cql", "iql"])

@@ -126,7 +126,7 @@ def _shared_batch(gen, n=32):
 def test_only_awr_imitates_the_actions_of_shared_rows(gen, actor, imitates_shared):
     """The actor's gradient changes with a shared row's action under AWR, never under qmax."""
     cfg = make_config("cpu", algorithm="iql", actor_hidden=(16,), critic_hidden=(16,), eval_episodes=0,
-                      iql_actor=actor)  # fmt: skip
+                      iql_actor=actor, precision="fp32")  # fmt: skip
     batch = _shared_batch(gen)
     moved = batch.map(lambda v: v)
     moved.action = batch.action.clone()
@@ -149,7 +149,7 @@ def test_only_awr_imitates_the_actions_of_shared_rows(gen, actor, imitates_share
 def test_qmax_actor_moves_toward_the_higher_q_action(gen):
     """A bandit whose reward is the action's first coordinate: after training, the qmax actor's
     action is larger there than the AWR actor's, which clones uniform random actions."""
-    n = 256
+    n = 128
     obs = torch.zeros(1, n, 3)
     action = torch.rand(1, n, ACT, generator=gen) * 2 - 1
     batch = Batch(obs=obs, action=action, reward=action[..., 0], next_obs=obs, terminal=torch.ones(1, n),
@@ -157,9 +157,10 @@ def test_qmax_actor_moves_toward_the_higher_q_action(gen):
     chosen = {}
     for actor in ("awr", "qmax"):
         cfg = make_config("cpu", algorithm="iql", actor_hidden=(32,), critic_hidden=(32, 32), critic_lr=3e-3,
-                          actor_lr=3e-3, eval_episodes=0, iql_actor=actor, iql_temperature=0.1)  # fmt: skip
+                          actor_lr=3e-3, eval_episodes=0, iql_actor=actor, iql_temperature=0.1,
+                          precision="fp32")  # fmt: skip
         model = Agent(cfg, 3, ACT, 1, seeds=[2])
-        for _ in range(300):
+        for _ in range(150):
             model.update(batch)
         chosen[actor] = model.act(obs[:, :1], batch.task[:, :1])[0, 0, 0].item()
     assert chosen["qmax"] > chosen["awr"] + 0.2

@@ -168,7 +168,7 @@ def test_config_file_errors_name_file_and_key(tmp_path):
     with pytest.raises(ConfigError, match=r"cfg.yaml: steps: Input should be a valid integer"):
         make_config("cpu", path)
     path.write_text('{"precision": "fp16"}')
-    with pytest.raises(ConfigError, match="precision: Input should be .fp32. or .bf16."):
+    with pytest.raises(ConfigError, match="precision: Input should be .auto., .fp32. or .bf16."):
         make_config("cpu", path)
     json_path = tmp_path / "cfg.json"
     json_path.write_text('{"critic_hidden": [8, 8], "shared_fraction": 0.25}')
