@@ -62,12 +62,13 @@ def resolve_precision(requested: str, device: torch.device) -> str:
     if key not in _SAID:
         _SAID.add(key)
         if requested == "auto":
-            why = f"{device.type} with {units}" if units else f"{device.type} without bf16 units (no AMX or AVX512-BF16)"
+            why = (f"{device.type} with {units}" if units
+                   else f"{device.type} without bf16 units (no AMX or AVX512-BF16)")
             print(f"precision auto: {resolved} ({why})", file=sys.stderr)
         elif requested == "bf16" and units is None:
-            warnings.warn(f"precision bf16 on a {device.type} without bf16 units (no AMX or AVX512-BF16): there bf16 is "
-                          "emulated, measured at 0.11x fp32's speed (README, Performance); precision auto picks fp32",
-                          stacklevel=2)
+            warnings.warn(f"precision bf16 on a {device.type} without bf16 units (no AMX or AVX512-BF16): there "
+                          "bf16 is emulated, measured at 0.11x fp32's speed (README, Performance); precision auto "
+                          "picks fp32", stacklevel=2)
     return resolved
 
 

@@ -93,7 +93,8 @@ def fit(
     device: Annotated[str | None, typer.Option(help="cpu or cuda[:N].")] = None,
     algorithm: Annotated[Algorithm | None, typer.Option(
         help="Base algorithm: cql (default), iql or rce (policy rce always trains rce).")] = None,
-    precision: Annotated[Precision | None, typer.Option(help="auto (bf16 where the hardware has bf16 units, else fp32), fp32 or bf16.")] = None,
+    precision: Annotated[Precision | None, typer.Option(
+        help="auto (bf16 where the hardware has bf16 units, else fp32), fp32 or bf16.")] = None,
     run_dir: Annotated[
         Path | None, typer.Option(help="Run folder (default runs/train/<out>/<policy>/seed<S>).")
     ] = None,
@@ -163,7 +164,8 @@ def compare(
     steps: Annotated[int | None, typer.Option(help="Gradient updates per run.")] = None,
     algorithm: Annotated[Algorithm | None, typer.Option(
         help="Base algorithm: cql (default), iql or rce (policy rce always trains rce).")] = None,
-    precision: Annotated[Precision | None, typer.Option(help="auto (bf16 where the hardware has bf16 units, else fp32), fp32 or bf16.")] = None,
+    precision: Annotated[Precision | None, typer.Option(
+        help="auto (bf16 where the hardware has bf16 units, else fp32), fp32 or bf16.")] = None,
     device: Annotated[str | None, typer.Option(help="cpu or cuda[:N].")] = None,
     run_dir: Annotated[Path | None, typer.Option(
         help="Comparison folder (default runs/compare/<spec name>).")] = None,
