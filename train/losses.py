@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any, cast
 
 import torch
 import torch.nn.functional as F
@@ -34,11 +35,12 @@ class Batch:
             values = [getattr(b, name) for b in batches]
             return None if any(v is None for v in values) else torch.stack(values)
 
-        return Batch(**{n: stacked(n) for n in Batch.__dataclass_fields__})
+        return Batch(**cast(dict[str, Any], {n: stacked(n) for n in Batch.__dataclass_fields__}))
 
     def map(self, fn: Callable[[Tensor], Tensor]) -> Batch:
         """A batch of ``fn`` applied to every field that is set (``shared`` may be None)."""
-        return Batch(**{n: None if (v := getattr(self, n)) is None else fn(v) for n in Batch.__dataclass_fields__})
+        fields = {n: None if (v := getattr(self, n)) is None else fn(v) for n in Batch.__dataclass_fields__}
+        return Batch(**cast(dict[str, Any], fields))
 
     def select(self, runs: slice) -> Batch:
         """The rows of some runs (views)."""

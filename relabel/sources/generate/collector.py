@@ -194,14 +194,14 @@ def evaluate_policy(model: Any, make_env: Callable[[], Any], episodes: int) -> t
     return float(np.mean(successes)), float(np.mean(returns))
 
 
-def _atomic(path: Path, write: Callable[[Path], None]) -> None:
+def _atomic(path: Path, write: Callable[[Path], object]) -> None:
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     write(tmp)
     os.replace(tmp, path)
 
 
 def _save_episodes(path: Path, episodes: list[Episode]) -> None:
-    arrays: dict[str, np.ndarray] = {}
+    arrays: dict[str, Any] = {}
     for i, ep in enumerate(episodes):
         for name in ("observations", "actions", "rewards", "terminations", "truncations"):
             arrays[f"{i}/{name}"] = getattr(ep, name)
@@ -221,8 +221,9 @@ def _load_episodes(path: Path) -> list[Episode]:
         out = []
         for i in range(n):
             infos = {k.split("/", 2)[2]: z[k] for k in z.files if k.startswith(f"{i}/info/")}
-            out.append(Episode(*(z[f"{i}/{name}"] for name in (
-                "observations", "actions", "rewards", "terminations", "truncations")), infos))
+            fields = {name: z[f"{i}/{name}"] for name in (
+                "observations", "actions", "rewards", "terminations", "truncations")}
+            out.append(Episode(**fields, infos=infos))
     return out
 
 
