@@ -26,7 +26,7 @@ def main() -> None:
             continue
         out = dst / "runs" / run.parent.name / run.name
         out.mkdir(parents=True, exist_ok=True)
-        for name in ("config.json", "eval.json", "metrics.jsonl", "curves.png"):
+        for name in ("config.json", "eval.json", "metrics.jsonl", "curves.png", "provenance.json"):
             if (run / name).exists():
                 shutil.copy2(run / name, out / name)
         if (run / "rounds" / "rounds.json").exists():
