@@ -269,4 +269,12 @@ def read_round_weights(out: Path, policy: str, task: str, k: int,
     path = folder / f"{task}.parquet"
     if not path.exists():
         raise OutputError(f"{path}: no such round file")
-    return pq.read_table(path, columns=["weight"]).column(0).to_numpy()
+    try:
+        weights = pq.read_table(path, columns=["weight"]).column(0).to_numpy()
+    except (pa.ArrowInvalid, KeyError, OSError) as err:
+        raise OutputError(f"{path}: not a readable round file ({str(err).splitlines()[0]})") from None
+    bad = ~(np.isfinite(weights) & (weights >= 0) & (weights <= 1))
+    if bad.any():
+        raise OutputError(f"{path}: weight: {int(bad.sum())} values outside [0, 1] or not finite (first "
+                          f"{float(weights[bad][0])!r} at row {int(np.flatnonzero(bad)[0])}); rescore again")
+    return weights

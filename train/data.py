@@ -200,15 +200,26 @@ def apply_round(dataset: Dataset, round_index: int) -> None:
         path = path / f"{task}.parquet"
         # weight_scored carries the critic's weight on own rows too (used with weight_own_prob);
         # on shared rows it equals weight.
-        names = pq.ParquetFile(path).schema_arrow.names if path.is_file() else []
+        try:
+            names = pq.ParquetFile(path).schema_arrow.names if path.is_file() else []
+        except (pa.ArrowInvalid, OSError) as err:
+            raise DataError(f"{path}: not a readable parquet file ({err})") from None
         column = "weight_scored" if "weight_scored" in names else "weight"
+        for name in dict.fromkeys([column, *(n for n in ("weight", "weight_scored") if n in names)]):
+            values = _read_column(path, name).astype(np.float32)
+            if values.shape != rows.order.shape:
+                raise DataError(f"{path}: {values.shape[0]} weights for {rows.order.shape[0]} rows")
+            bad = ~(np.isfinite(values) & (values >= 0) & (values <= 1))
+            if bad.any():
+                raise DataError(f"{path}: {name}: {int(bad.sum())} values outside [0, 1] or not finite (first "
+                                f"{float(values[bad][0])!r} at row {int(np.flatnonzero(bad)[0])}); rescore again")
         weights = _read_column(path, column).astype(np.float32)
-        if weights.shape != rows.order.shape:
-            raise DataError(f"{path}: {weights.shape[0]} weights for {rows.order.shape[0]} rows")
         rows.weights = weights[rows.order]
         rewards = _read_column(path, "reward").astype(np.float32) if "reward" in names else rows.file_rewards
         if rewards.shape != rows.order.shape and "reward" in names:
             raise DataError(f"{path}: {rewards.shape[0]} rewards for {rows.order.shape[0]} rows")
+        if "reward" in names and not np.isfinite(rewards).all():
+            raise DataError(f"{path}: reward: {int((~np.isfinite(rewards)).sum())} values not finite; rescore again")
         rows.rewards = rewards[rows.order] if "reward" in names else rows.file_rewards
     dataset.round = round_index
 

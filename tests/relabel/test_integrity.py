@@ -170,3 +170,27 @@ def test_second_writer_on_a_folder_fails_clearly(flat_build, tmp_path):
 def test_source_error_names_the_nan_row_in_the_library_too(tmp_path):
     with pytest.raises(SourceError, match="rewards: 1 rows hold NaN or inf, the first is row 12"):
         api.build_file(flat_spec(tmp_path, _nan_source(tmp_path, "rewards", rows=(12,))))
+
+
+class _FiniteCritic(torch.nn.Module):
+    def forward(self, obs: torch.Tensor, action: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
+        return obs[:, 0] + action[:, 0]
+
+
+@pytest.mark.parametrize("value", [float("nan"), 5.0, -1.0])
+def test_round_weights_outside_zero_one_are_refused(flat_build, tmp_path, value):
+    import pyarrow as pa
+
+    from relabel.errors import OutputError
+
+    critic = _save(_FiniteCritic(), tmp_path / "critic")
+    assert run("rescore", flat_build, "--policy", "cuds", "--critic", critic, "-q").exit_code == 0
+    path = flat_build / "cuds" / "rounds" / "1" / "a.parquet"
+    good = read_round_weights(flat_build, "cuds", "a", 1)
+    assert np.isfinite(good).all() and ((good >= 0) & (good <= 1)).all()
+    table = pq.read_table(path)
+    weights = table.column("weight").to_numpy().copy()
+    weights[3] = value
+    pq.write_table(table.set_column(table.schema.get_field_index("weight"), "weight", pa.array(weights)), path)
+    with pytest.raises(OutputError, match=r"weight: 1 values outside \[0, 1\] or not finite .* at row 3"):
+        read_round_weights(flat_build, "cuds", "a", 1)

@@ -66,3 +66,25 @@ def test_resumed_cuds_run_advances_tau_by_the_updates_since_the_last_round(tmp_p
     records = read_rounds(out, "cuds", run / "rounds")
     assert [r["critic_step"] for r in records] == [10, 20, 40]
     assert [r["steps"] for r in records] == [10, 10, 20]
+
+
+@pytest.mark.parametrize(("value", "match"), [(float("nan"), "not finite"), (5.0, r"outside \[0, 1\]"),
+                                              (-1.0, r"outside \[0, 1\]")])
+def test_a_damaged_round_file_is_refused_not_trained_on(tmp_path, monkeypatch, value, match):
+    import pyarrow as pa
+
+    from train.data import DataError, load_dataset
+
+    out, run = build_cuds(tmp_path, monkeypatch)
+    fit(out, "cuds", tiny_config(steps=20), run, progress=False, rescore_hook=relabel_rescore_hook(out, "cuds", run))
+    task = api.read_manifest(out)["tasks"][0]
+    path = run / "rounds" / "1" / f"{task}.parquet"
+    table = pq.read_table(path)
+    weights = table.column("weight").to_numpy().copy()
+    weights[len(weights) // 2] = value
+    pq.write_table(table.set_column(table.schema.get_field_index("weight"), "weight", pa.array(weights)), path)
+    with pytest.raises(DataError, match=match):
+        load_dataset(out, "cuds", round=1, rounds_root=run / "rounds")
+    path.write_bytes(path.read_bytes()[:100])  # truncated
+    with pytest.raises(DataError, match="not a readable parquet file|cannot read"):
+        load_dataset(out, "cuds", round=1, rounds_root=run / "rounds")
