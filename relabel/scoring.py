@@ -214,17 +214,22 @@ def conservative_weights(
     own = ~shared
     if not own.any():
         raise OutputError("task has no own rows to set the percentile threshold")
-    threshold = float(np.percentile(q[own], percentile))
-    delta = (q - threshold).astype(np.float32)
+    # float64 throughout: any finite float32 Q (up to +-3.4e38) gives finite deltas, scales and
+    # weights, where float32 differences of such values overflow to inf and their ratios to NaN.
+    q64 = q.astype(np.float64)
+    threshold = float(np.percentile(q64[own], percentile))
+    delta = q64 - threshold
     scale = float(np.abs(delta[shared]).mean()) if shared.any() else float(np.abs(delta).mean())
     state = tau_state.update(scale, steps, decay)
-    value_scale = float(np.std(q[own], dtype=np.float64))
+    value_scale = float(np.std(q64[own]))
     lo = max(tau_floor * value_scale, TAU_EPS)
     hi = None if tau_ceiling is None else max(tau_ceiling * value_scale, lo)
     tau = clip_tau(state.ema if state.ema is not None else lo, lo, hi)
     scored = sigmoid(delta / tau)
     weight = np.where(shared, scored, np.float32(1.0)).astype(np.float32)
-    return TaskWeights(weight, scored, q, delta, threshold, tau, state, value_scale)
+    limit = float(np.finfo(np.float32).max)
+    delta32 = np.clip(delta, -limit, limit).astype(np.float32)
+    return TaskWeights(weight, scored, q, delta32, threshold, tau, state, value_scale)
 
 
 def selection_shares(summary: dict[str, Any]) -> tuple[float, float] | None:

@@ -214,3 +214,24 @@ def test_inspect_shows_rounds_with_kept_mass(cuds_build, tmp_path):
     assert (runs / "1" / "g0.parquet").exists() and (runs / "rounds.json").exists()
     result = CliRunner().invoke(app, ["inspect", str(out), "--rounds", str(runs)])
     assert result.exit_code == 0 and "cuds: rescoring rounds" in result.output
+
+
+@pytest.mark.parametrize("magnitude", [1e30, 1e36, 3e38])
+def test_weights_are_finite_for_any_finite_q_and_warn_nothing(magnitude):
+    import warnings
+
+    from relabel.scoring import TauState, conservative_weights
+
+    rng = np.random.default_rng(0)
+    q = (rng.uniform(-1, 1, 200) * magnitude).astype(np.float32)
+    assert np.isfinite(q).all()
+    shared = rng.random(200) < 0.5
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no RuntimeWarning on stderr either
+        w = conservative_weights(q, shared, 50.0, TauState(), 0.01, None, 0.995, 10)
+    assert np.isfinite(w.weight).all() and ((w.weight >= 0) & (w.weight <= 1)).all()
+    assert np.isfinite(w.delta).all() and np.isfinite(w.tau)
+    assert (w.weight[~shared] == 1).all()
+    # order is kept: a larger Q never gets a smaller weight
+    order = np.argsort(q[shared])
+    assert (np.diff(w.weight[shared][order]) >= 0).all()
