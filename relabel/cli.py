@@ -165,7 +165,9 @@ def rescore(
 @app.command()
 def export(
     out_dir: Annotated[Path, typer.Argument(help="A build folder.")],
-    fmt: Annotated[str, typer.Option("--format", help="parquet, hdf5, d4rl (a D4RL file per task) or minari.")],
+    fmt: Annotated[str, typer.Option("--format", help=(
+        "parquet, hdf5, d4rl (a D4RL file per task), minari, minari-arrow or minari-parquet (Minari "
+        "datasets in its HDF5, Arrow or Parquet storage)."))],
     dest: Annotated[Path | None, typer.Option(help="Where to write (default: the build folder).")] = None,
     policy: Annotated[list[str] | None, typer.Option(help="Only these policies (repeatable).")] = None,
     weights: Annotated[str, typer.Option(

@@ -28,7 +28,9 @@ from relabel.writers.hdf5 import HDF5PolicyFile
 from relabel.writers.minari import MinariWriter, minari_id
 from relabel.writers.parquet import ParquetWriter
 
-FORMATS = ("parquet", "hdf5", "d4rl", "minari")
+#: Minari export formats: the name given to ``--format`` -> Minari's ``data_format`` (minari 0.5).
+MINARI_FORMATS = {"minari": "hdf5", "minari-arrow": "arrow", "minari-parquet": "parquet"}
+FORMATS = ("parquet", "hdf5", "d4rl", *MINARI_FORMATS)
 
 
 def export_build(
@@ -44,10 +46,10 @@ def export_build(
     Args:
         out: a complete build folder.
         fmt: parquet (``<dest>/<policy>/<task>.parquet``), hdf5 (``<dest>/<policy>.hdf5``, a
-            group per task), d4rl (``<dest>/<policy>/<task>.hdf5``, D4RL root keys) or minari
-            (one dataset per policy and task under the Minari root ``dest``, default
-            ``OUT/minari``).
-        dest: where to write; defaults to ``out`` (``out/minari`` for Minari).
+            group per task), d4rl (``<dest>/<policy>/<task>.hdf5``, D4RL root keys), or minari,
+            minari-arrow, minari-parquet (one dataset per policy and task under the Minari root
+            ``dest``, default ``OUT/<format>``, in Minari's HDF5, Arrow or Parquet storage).
+        dest: where to write; defaults to ``out`` (``out/<format>`` for the Minari formats).
         policies: a subset of the built policies; default all.
         weights: column or resample, and which round (default: column, latest round).
     """
@@ -68,7 +70,7 @@ def export_build(
     written: list[str] = []
     for policy in chosen:
         folders = {"parquet": (dest or out) / policy, "hdf5": dest or out, "d4rl": (dest or out / "d4rl") / policy}
-        remove_stale_temps(folders.get(fmt, dest or out / "minari"))  # what killed exports left
+        remove_stale_temps(folders.get(fmt, dest or out / fmt))  # what killed exports left
         job = _Job(out, manifest, policy, how, how.round_of(out, policy), progress)
         if fmt == "parquet":
             written += _export_parquet(job, (dest or out) / policy)
@@ -77,7 +79,7 @@ def export_build(
         elif fmt == "d4rl":
             written += _export_d4rl(job, (dest or out / "d4rl") / policy)
         else:
-            written += _export_minari(job, dest or out / "minari")
+            written += _export_minari(job, dest or out / fmt, MINARI_FORMATS[fmt])
     return written
 
 
@@ -180,7 +182,7 @@ def _export_d4rl(job: _Job, dest: Path) -> list[str]:
     return paths
 
 
-def _export_minari(job: _Job, root: Path) -> list[str]:
+def _export_minari(job: _Job, root: Path, data_format: str) -> list[str]:
     paths = []
     for name in job.files:
         job.refuse_overwrite(root / minari_id(job.manifest["spec"]["name"], job.policy, name))
@@ -189,6 +191,6 @@ def _export_minari(job: _Job, root: Path) -> list[str]:
         env = evaluation_env(job.manifest["spec"], name)
         settings = ", ".join(f"{k} {v}" for k, v in job.how.describe(job.round).items())
         description = f"relabel effective dataset {dataset_id} ({settings}); {env.note}"
-        write_all(MinariWriter(root, dataset_id, description, env=env.spec), batches)
+        write_all(MinariWriter(root, dataset_id, description, env=env.spec, data_format=data_format), batches)
         paths.append(str(root / dataset_id))
     return paths

@@ -2,7 +2,12 @@
 
 Episodes are the contiguous segments of the effective dataset, also cut after every terminal
 row (Minari episodes end at termination). Step infos carry one entry per transition:
-``weight``, ``shared``, ``source_task`` and ``row``. Where the build knows the evaluation
+``weight``, ``shared``, ``source_task`` and ``row``. Minari's Arrow and Parquet storages keep
+infos beside the observations, T + 1 per episode of T steps, as a recorded episode has them (the
+reset's info first): there entry 0 repeats the first transition's values and ``infos[k][1:]``
+lines up with the rewards (in the HDF5 storage ``infos[k]`` does), and the values come back as
+float64 / int64 / bool (they are stored as plain lists: minari 0.5.4's Arrow storage reads 1-D
+array infos back wrong). Where the build knows the evaluation
 environment (:mod:`relabel.eval_env`), its spec is the dataset's ``env`` and ``eval_env``, so
 ``dataset.recover_environment()`` works.
 """
@@ -29,12 +34,14 @@ def minari_id(spec_name: str, policy: str, task: str) -> str:
 class MinariWriter:
     """Collect one task's rows, then write them as a Minari dataset on close."""
 
-    def __init__(self, root: Path, dataset_id: str, description: str = "", env: Any = None):
+    def __init__(self, root: Path, dataset_id: str, description: str = "", env: Any = None,
+                 data_format: str = "hdf5"):
         # Absolute: minari 0.5 joins a relative root onto itself when it writes a dataset.
         self.root = Path(root).absolute()
         self.dataset_id = dataset_id
         self.description = description
         self.env = env  # a gymnasium EnvSpec or None
+        self.data_format = data_format  # Minari's storage: hdf5, arrow or parquet
         self._batches: list[pa.RecordBatch] = []
 
     def write(self, batch: pa.RecordBatch) -> None:
@@ -49,10 +56,10 @@ class MinariWriter:
             import minari
             from minari.data_collector import EpisodeBuffer
         except ImportError:
-            raise MissingDependencyError("minari", "'minari[hdf5]'") from None
+            raise MissingDependencyError("minari", f"'minari[{self.data_format}]'") from None
         table = pa.Table.from_batches(self._batches)
         self._batches = []
-        buffers = list(_episodes(table, EpisodeBuffer))
+        buffers = list(_episodes(table, EpisodeBuffer, with_reset_info=self.data_format != "hdf5"))
         obs_dim = table.schema.field("obs").type.list_size
         act_dim = table.schema.field("action").type.list_size
         tmp_root = temp_name(self.root / self.dataset_id)  # a Minari root of its own
@@ -73,7 +80,7 @@ class MinariWriter:
                     eval_env=self.env,
                     algorithm_name="relabel",
                     description=self.description or f"relabel effective dataset {self.dataset_id}",
-                    data_format="hdf5",
+                    data_format=self.data_format,
                 )
                 publish(tmp_root / self.dataset_id, self.root / self.dataset_id)
         finally:
@@ -84,7 +91,15 @@ class MinariWriter:
             discard(tmp_root)
 
 
-def _episodes(table: pa.Table, buffer_cls):
+def _info(values: np.ndarray, with_reset_info: bool) -> np.ndarray | list:
+    """One episode's info column: as is (HDF5), or with the reset's entry first as a plain list
+    (Arrow, Parquet: minari 0.5.4's Arrow storage reads 1-D array infos back wrong, lists right)."""
+    if not with_reset_info:
+        return values
+    return np.concatenate([values[:1], values]).tolist()
+
+
+def _episodes(table: pa.Table, buffer_cls, with_reset_info: bool = False):
     obs = to_matrix(table.column("obs"))
     nxt = to_matrix(table.column("next_obs"))
     act = to_matrix(table.column("action"))
@@ -102,7 +117,6 @@ def _episodes(table: pa.Table, buffer_cls):
             rewards=cols["reward"][sl],
             terminations=cols["terminal"][sl],
             truncations=cols["timeout"][sl] & ~cols["terminal"][sl],
-            infos={"weight": cols["weight"][sl], "shared": cols["shared"][sl],
-                   "source_task": cols["source_task"][sl], "row": cols["row"][sl]},
+            infos={name: _info(cols[name][sl], with_reset_info) for name in ("weight", "shared", "source_task", "row")},
         )
         start = end + 1

@@ -135,3 +135,25 @@ def test_pandas_and_polars_read_the_parquet_files(build):
     assert int((~frame["shared"]).sum()) == stats["rows_own"]
     assert np.stack(frame["obs"].to_numpy()).shape == (len(frame), manifest["obs_dim"])
     assert pl.read_parquet(path)["obs"].dtype == pl.Array(pl.Float32, manifest["obs_dim"])
+
+
+@pytest.mark.parametrize("fmt", ["minari-arrow", "minari-parquet"])
+def test_minari_arrow_and_parquet_exports_hold_the_hdf5_exports_episodes(build, tmp_path, fmt):
+    import minari
+
+    out, manifest = build
+    export_build(out, "minari", tmp_path / "h5", ["uds"])
+    export_build(out, fmt, tmp_path / fmt, ["uds"])
+    for name in manifest["tasks"]:
+        dataset_id = f"point-uds-{name}-v0"
+        ref = minari.MinariDataset(tmp_path / "h5" / dataset_id / "data")
+        got = minari.MinariDataset(tmp_path / fmt / dataset_id / "data")
+        assert got.storage.metadata["data_format"] == fmt.removeprefix("minari-")
+        assert got.total_steps == ref.total_steps and got.total_episodes == ref.total_episodes
+        for a, b in zip(ref.iterate_episodes(), got.iterate_episodes(), strict=True):
+            np.testing.assert_array_equal(a.observations, b.observations)
+            np.testing.assert_array_equal(a.actions, b.actions)
+            np.testing.assert_array_equal(a.rewards, b.rewards)
+            np.testing.assert_array_equal(a.infos["weight"], b.infos["weight"][1:])  # the reset's first
+            assert b.infos["weight"][0] == b.infos["weight"][1]
+        assert got.recover_environment().spec.id == "PointMaze_UMaze-v3"
