@@ -165,9 +165,7 @@ def rescore(
 @app.command()
 def export(
     out_dir: Annotated[Path, typer.Argument(help="A build folder.")],
-    fmt: Annotated[str, typer.Option("--format", help=(
-        "parquet, hdf5, d4rl (a D4RL file per task), minari, minari-arrow or minari-parquet (Minari "
-        "datasets in its HDF5, Arrow or Parquet storage)."))],
+    fmt: Annotated[str, typer.Option("--format", help="parquet, hdf5, d4rl (a D4RL file per task) or minari.")],
     dest: Annotated[Path | None, typer.Option(help="Where to write (default: the build folder).")] = None,
     policy: Annotated[list[str] | None, typer.Option(help="Only these policies (repeatable).")] = None,
     weights: Annotated[str, typer.Option(
@@ -178,6 +176,9 @@ def export(
         help="Read rounds from a run's own folder (RUN_DIR/rounds) instead of the build's.")] = None,
     copies: Annotated[int, typer.Option(help="resample: expected copies of a row of weight 1.")] = 1,
     seed: Annotated[int, typer.Option(help="resample: seed of the draws.")] = 0,
+    minari_format: Annotated[str, typer.Option(
+        help="minari: Minari's storage, hdf5, arrow or parquet (default root OUT/minari, or OUT/minari-<storage>).")]
+        = "hdf5",
     quiet: Annotated[bool, typer.Option("--quiet", "-q")] = False,
 ) -> None:
     """Hand a build to other code: D4RL-key HDF5, Minari datasets, or Parquet, weighted or resampled."""
@@ -186,7 +187,7 @@ def export(
 
     with errors(), row_progress(quiet) as progress:
         how = ExportWeights(weights, round, rounds_dir, copies, seed)
-        paths = export_build(out_dir, fmt, dest, policy, progress, weights=how)
+        paths = export_build(out_dir, fmt, dest, policy, progress, weights=how, minari_format=minari_format)
     for p in paths:
         typer.echo(p)  # plain: one path a line, never wrapped, for $(relabel export ...)
 

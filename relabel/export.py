@@ -28,9 +28,9 @@ from relabel.writers.hdf5 import HDF5PolicyFile
 from relabel.writers.minari import MinariWriter, minari_id
 from relabel.writers.parquet import ParquetWriter
 
-#: Minari export formats: the name given to ``--format`` -> Minari's ``data_format`` (minari 0.5).
-MINARI_FORMATS = {"minari": "hdf5", "minari-arrow": "arrow", "minari-parquet": "parquet"}
-FORMATS = ("parquet", "hdf5", "d4rl", *MINARI_FORMATS)
+FORMATS = ("parquet", "hdf5", "d4rl", "minari")
+#: Minari's storages (``data_format`` of minari 0.5) that ``--minari-format`` chooses from.
+MINARI_FORMATS = ("hdf5", "arrow", "parquet")
 
 
 def export_build(
@@ -40,23 +40,28 @@ def export_build(
     policies: list[str] | None = None,
     progress: Callable[[str, int], Callable[[int], None]] | None = None,
     weights: ExportWeights | None = None,
+    minari_format: str = "hdf5",
 ) -> list[str]:
     """Write ``fmt`` files for the chosen policies of a build; returns the paths written.
 
     Args:
         out: a complete build folder.
         fmt: parquet (``<dest>/<policy>/<task>.parquet``), hdf5 (``<dest>/<policy>.hdf5``, a
-            group per task), d4rl (``<dest>/<policy>/<task>.hdf5``, D4RL root keys), or minari,
-            minari-arrow, minari-parquet (one dataset per policy and task under the Minari root
-            ``dest``, default ``OUT/<format>``, in Minari's HDF5, Arrow or Parquet storage).
-        dest: where to write; defaults to ``out`` (``out/<format>`` for the Minari formats).
+            group per task), d4rl (``<dest>/<policy>/<task>.hdf5``, D4RL root keys) or minari
+            (one dataset per policy and task under the Minari root ``dest``, default
+            ``OUT/minari``, or ``OUT/minari-<storage>`` for a storage other than HDF5).
+        dest: where to write; defaults to ``out`` (the Minari root above for Minari).
         policies: a subset of the built policies; default all.
         weights: column or resample, and which round (default: column, latest round).
+        minari_format: Minari's storage for ``minari``: hdf5, arrow or parquet.
     """
     from relabel.api import read_manifest
 
     if fmt not in FORMATS:
         raise OutputError(f"--format {fmt!r}: expected one of {', '.join(FORMATS)}")
+    if minari_format not in MINARI_FORMATS:
+        raise OutputError(f"--minari-format {minari_format!r}: expected one of {', '.join(MINARI_FORMATS)}")
+    minari_root = dest or out / ("minari" if minari_format == "hdf5" else f"minari-{minari_format}")
     manifest = read_manifest(out)
     chosen = policies or list(manifest["policies"])
     unknown = [p for p in chosen if p not in manifest["policies"]]
@@ -70,7 +75,7 @@ def export_build(
     written: list[str] = []
     for policy in chosen:
         folders = {"parquet": (dest or out) / policy, "hdf5": dest or out, "d4rl": (dest or out / "d4rl") / policy}
-        remove_stale_temps(folders.get(fmt, dest or out / fmt))  # what killed exports left
+        remove_stale_temps(folders.get(fmt, minari_root))  # what killed exports left
         job = _Job(out, manifest, policy, how, how.round_of(out, policy), progress)
         if fmt == "parquet":
             written += _export_parquet(job, (dest or out) / policy)
@@ -79,7 +84,7 @@ def export_build(
         elif fmt == "d4rl":
             written += _export_d4rl(job, (dest or out / "d4rl") / policy)
         else:
-            written += _export_minari(job, dest or out / fmt, MINARI_FORMATS[fmt])
+            written += _export_minari(job, minari_root, minari_format)
     return written
 
 

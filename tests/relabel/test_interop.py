@@ -137,18 +137,19 @@ def test_pandas_and_polars_read_the_parquet_files(build):
     assert pl.read_parquet(path)["obs"].dtype == pl.Array(pl.Float32, manifest["obs_dim"])
 
 
-@pytest.mark.parametrize("fmt", ["minari-arrow", "minari-parquet"])
-def test_minari_arrow_and_parquet_exports_hold_the_hdf5_exports_episodes(build, tmp_path, fmt):
+@pytest.mark.parametrize("storage", ["arrow", "parquet"])
+def test_minari_arrow_and_parquet_exports_hold_the_hdf5_exports_episodes(build, tmp_path, monkeypatch, storage):
     import minari
 
     out, manifest = build
     export_build(out, "minari", tmp_path / "h5", ["uds"])
-    export_build(out, fmt, tmp_path / fmt, ["uds"])
+    export_build(out, "minari", None, ["uds"], minari_format=storage)  # default root OUT/minari-<storage>
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(out / f"minari-{storage}"))
     for name in manifest["tasks"]:
         dataset_id = f"point-uds-{name}-v0"
         ref = minari.MinariDataset(tmp_path / "h5" / dataset_id / "data")
-        got = minari.MinariDataset(tmp_path / fmt / dataset_id / "data")
-        assert got.storage.metadata["data_format"] == fmt.removeprefix("minari-")
+        got = minari.load_dataset(dataset_id)  # Minari's own loader, from its root
+        assert got.storage.metadata["data_format"] == storage
         assert got.total_steps == ref.total_steps and got.total_episodes == ref.total_episodes
         for a, b in zip(ref.iterate_episodes(), got.iterate_episodes(), strict=True):
             np.testing.assert_array_equal(a.observations, b.observations)
@@ -157,3 +158,10 @@ def test_minari_arrow_and_parquet_exports_hold_the_hdf5_exports_episodes(build, 
             np.testing.assert_array_equal(a.infos["weight"], b.infos["weight"][1:])  # the reset's first
             assert b.infos["weight"][0] == b.infos["weight"][1]
         assert got.recover_environment().spec.id == "PointMaze_UMaze-v3"
+
+
+def test_unknown_minari_storage_is_one_line(build):
+    from relabel.errors import OutputError
+
+    with pytest.raises(OutputError, match="--minari-format 'zarr': expected one of hdf5, arrow, parquet"):
+        export_build(build[0], "minari", None, ["uds"], minari_format="zarr")
