@@ -14,6 +14,10 @@ from relabel.sources.base import SourceData, fingerprint_arrays
 from relabel.table import Columns
 
 
+#: Remote datasets a shipped spec stands in for offline, on locally generated data of their shape.
+OFFLINE_STANDINS = {"D4RL/antmaze/medium-play-v1": "specs/antmaze_medium_shaped.yaml"}
+
+
 def open_minari(dataset_id: str | None, path: str | None, download: bool) -> Any:
     """Open a Minari dataset by folder path or by id in the local root.
 
@@ -37,9 +41,11 @@ def open_minari(dataset_id: str | None, path: str | None, download: bool) -> Any
     local = set(minari.list_local_datasets())
     if dataset_id not in local and not download:
         root = os.environ.get("MINARI_DATASETS_PATH", "~/.minari/datasets")
+        standin = OFFLINE_STANDINS.get(dataset_id)
+        hint = f"; offline, {standin} runs the same tasks on generated stand-in data" if standin else ""
         raise SourceError(
             f"Minari dataset {dataset_id!r} is not in the local root ({root}): pass --download "
-            f"to fetch it, or run `minari download {dataset_id}` on a machine with a network"
+            f"to fetch it, or run `minari download {dataset_id}` on a machine with a network{hint}"
         )
     if download and dataset_id not in local:
         _check_remote_dependency()

@@ -3,6 +3,7 @@ real dataset without --download fails with one line saying how to get it."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -49,3 +50,26 @@ def test_real_antmaze_without_download_is_one_line(tmp_path):
     lines = [ln for ln in result.output.splitlines() if ln.strip()]
     assert len(lines) == 1
     assert "D4RL/antmaze/medium-play-v1" in lines[0] and "--download" in lines[0]
+    assert "specs/antmaze_medium_shaped.yaml" in lines[0]  # how to try the path offline
+
+
+def test_antmaze_offline_standin_builds_trains_and_evaluates_in_the_real_env(tmp_path):
+    from train.config import make_config
+    from train.loop import fit
+
+    spec = yaml.safe_load((SPECS / "antmaze_medium_shaped.yaml").read_text())
+    spec["source"]["params"]["transitions"] = 3000  # the shipped spec's data, smaller
+    spec["split"]["n_chunks"] = 15
+    spec["output"]["dir"] = str(tmp_path / "out")
+    spec["evaluation"]["episodes"] = 1
+    path = tmp_path / "shaped.yaml"
+    path.write_text(yaml.safe_dump(spec))
+    manifest = api.build_file(path)
+    assert manifest["spec"]["name"].endswith("shaped-test-data")  # stand-in data says so
+    cfg = make_config("cpu", algorithm="iql", actor_hidden=(16,), critic_hidden=(16,), batch_per_task=8,
+                      steps=100, log_every=50, eval_every=0, eval_episodes=1, checkpoint_every=100,
+                      precision="fp32")
+    fit(tmp_path / "out", "uds", cfg, tmp_path / "run", progress=False)
+    evaluation = json.loads((tmp_path / "run" / "eval.json").read_text())
+    assert evaluation["step"] == 100 and set(evaluation["success"]) == set(manifest["tasks"])
+    assert evaluation["episodes"] == 1
