@@ -13,7 +13,6 @@ from relabel.errors import MissingDependencyError, SourceError
 from relabel.sources.base import SourceData, fingerprint_arrays
 from relabel.table import Columns
 
-
 #: Remote datasets a shipped spec stands in for offline, on locally generated data of their shape.
 OFFLINE_STANDINS = {"D4RL/antmaze/medium-play-v1": "specs/antmaze_medium_shaped.yaml"}
 
