@@ -27,6 +27,20 @@ err = Console(stderr=True)
 out = Console()
 
 
+def _print_version(value: bool) -> None:
+    if value:
+        from relabel.table import FORMAT_VERSION
+
+        typer.echo(f"relabel {__version__} (format {FORMAT_VERSION})")
+        raise typer.Exit()
+
+
+@app.callback()
+def _options(version: Annotated[bool, typer.Option(
+        "--version", callback=_print_version, is_eager=True, help="Print the version and exit.")] = False) -> None:
+    """Share multi-task offline RL data without cross-task reward labels (UDS / CUDS)."""
+
+
 def one_line(message: str) -> str:
     """A message as one line: a library's multi-line text (h5py, torch) joined with spaces."""
     return " ".join(part.strip() for part in message.splitlines() if part.strip())
@@ -147,7 +161,7 @@ def rescore(
     ray_address: Annotated[str | None, typer.Option(
         help="--engine ray: the cluster to join (default $RAY_ADDRESS; neither: a local Ray instance).")] = None,
     workers: Annotated[int, typer.Option(help="--engine ray: scoring actors (CPUs of a local instance).")] = 2,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.")] = False,
 ) -> None:
     """A new round: CUDS/CDS weights from a critic or a Q-values file; VICE rewards from a policy's actions."""
     from relabel import api
@@ -179,7 +193,7 @@ def export(
     minari_format: Annotated[str, typer.Option(
         help="minari: Minari's storage, hdf5, arrow or parquet (default root OUT/minari, or OUT/minari-<storage>).")]
         = "hdf5",
-    quiet: Annotated[bool, typer.Option("--quiet", "-q")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.")] = False,
 ) -> None:
     """Hand a build to other code: D4RL-key HDF5, Minari datasets, or Parquet, weighted or resampled."""
     from relabel.export import export_build

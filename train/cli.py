@@ -13,8 +13,22 @@ from train.config import TrainError, make_config, read_config_file
 app = typer.Typer(
     add_completion=False,
     no_args_is_help=True,
-    help="Multi-task CQL on the effective datasets written by `relabel build`.",
+    help="Multi-task offline RL (CQL, IQL, RCE) on the effective datasets written by `relabel build`.",
 )
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        from relabel import __version__
+
+        typer.echo(f"train (relabel {__version__})")
+        raise typer.Exit()
+
+
+@app.callback()
+def _options(version: Annotated[bool, typer.Option(
+        "--version", callback=_print_version, is_eager=True, help="Print the version and exit.")] = False) -> None:
+    """Multi-task offline RL (CQL, IQL, RCE) on the effective datasets written by `relabel build`."""
 
 
 class Profile(StrEnum):

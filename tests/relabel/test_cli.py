@@ -65,3 +65,12 @@ def test_inspect_incomplete_build(tmp_path):
     result = runner.invoke(app, ["inspect", str(tmp_path / "half")])
     assert result.exit_code == 2
     assert "did not complete" in result.output
+
+
+def test_version_option_of_both_tools():
+    from relabel import __version__
+    from train.cli import app as train_app
+
+    for tool, expected in ((app, f"relabel {__version__} (format "), (train_app, f"train (relabel {__version__})")):
+        result = CliRunner().invoke(tool, ["--version"])
+        assert result.exit_code == 0 and result.output.startswith(expected)
