@@ -109,8 +109,10 @@ def imitation_diagnostics(adv_weights: Tensor, imitation: Tensor, shared: Tensor
 
     Returns:
         Per run (R,): ``adv_weight_{own,shared}_{mean,p90}`` (0 where a batch has no such rows);
-        ``imitation_ess``, the effective sample size ``(sum m)^2 / sum m^2`` of the imitation
-        weights ``m`` as a fraction of the batch (1: every row counts alike, i.e. cloning);
+        ``adv_weight_ess``, the effective sample size ``(sum a)^2 / sum a^2`` of the advantage
+        weights as a fraction of the batch (1: flat weights, the critic ranks nothing);
+        ``imitation_ess``, the same of the imitation weights ``m`` (1: every row counts alike,
+        i.e. cloning);
         ``actor_shared_share``, the shared rows' part ``sum_shared m / sum m`` of the imitation.
     """
     shared = torch.zeros_like(adv_weights) if shared is None else shared
@@ -121,6 +123,8 @@ def imitation_diagnostics(adv_weights: Tensor, imitation: Tensor, shared: Tensor
         out[f"adv_weight_{name}_mean"] = torch.where(
             count > 0, masked.nansum(-1) / count.clamp(min=1), torch.zeros_like(count, dtype=adv_weights.dtype))
         out[f"adv_weight_{name}_p90"] = torch.nan_to_num(torch.nanquantile(masked, 0.9, dim=-1), nan=0.0)
+    out["adv_weight_ess"] = (adv_weights.sum(-1).square() / adv_weights.square().sum(-1).clamp(min=1e-30)
+                             / adv_weights.shape[-1])
     mass = imitation.sum(-1)
     out["imitation_ess"] = mass.square() / imitation.square().sum(-1).clamp(min=1e-30) / imitation.shape[-1]
     out["actor_shared_share"] = (imitation * shared).sum(-1) / mass.clamp(min=1e-30)

@@ -25,7 +25,8 @@ SCORE_EVALUATIONS = 3  # a run's score: the mean of its last evaluations (fewer 
 #: The actor's imitation diagnostics (``train.losses.imitation_diagnostics``), as the report shows them.
 DIAGNOSTICS = {"adv_weight_own_mean": "adv. weight own, mean", "adv_weight_shared_mean": "shared, mean",
                "adv_weight_own_p90": "own, p90", "adv_weight_shared_p90": "shared, p90",
-               "imitation_ess": "imitation ESS / batch", "actor_shared_share": "shared part of imitation"}
+               "adv_weight_ess": "adv. weight ESS / batch", "imitation_ess": "imitation ESS / batch",
+               "actor_shared_share": "shared part of imitation"}
 
 
 def t95(df: int) -> float:

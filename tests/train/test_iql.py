@@ -111,6 +111,10 @@ def test_imitation_diagnostics_on_a_known_own_shared_split():
     mass = adv.sum(-1)
     torch.testing.assert_close(d["imitation_ess"], mass.square() / adv.square().sum(-1) / 8)
     torch.testing.assert_close(d["imitation_ess"][1], torch.tensor(1.0))  # flat weights: cloning
+    torch.testing.assert_close(d["adv_weight_ess"], d["imitation_ess"])  # here imitation = adv weights
+    own_only = imitation_diagnostics(adv, adv * (1 - shared), shared)  # an actor imitating own rows only
+    torch.testing.assert_close(own_only["adv_weight_ess"], d["adv_weight_ess"])
+    torch.testing.assert_close(own_only["actor_shared_share"], torch.tensor([0.0, 0.0]))
     torch.testing.assert_close(d["actor_shared_share"], torch.tensor([9.5 / 17.5, 0.0]))
 
 
