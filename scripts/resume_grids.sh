@@ -4,7 +4,7 @@
 # checkpoint, so running this again after an interruption continues where the grids stopped.
 # A grid that is already running (same spec and run folder) is not started twice.
 #
-#   bash scripts/resume_grids.sh [v4probe|main|mainweighted|pointmaze|table9|unlabeled|learned|pmlearned|pmrce|umlearned|umrce|cqlpeer|mwbudget|pmbudget|mwbudget32|pmbudget32 ...]
+#   bash scripts/resume_grids.sh [v4probe|v4qmax|main|mainweighted|pointmaze|table9|unlabeled|learned|pmlearned|pmrce|umlearned|umrce|cqlpeer|mwbudget|pmbudget|mwbudget32|pmbudget32 ...]
 #   (default: all but mwbudget32 and pmbudget32, the fp32 probes for CPUs without bf16 units)
 #
 # Meta-World: the results/v3 grids ran on the scripted stand-in data, which is now
@@ -26,7 +26,14 @@ SPEC[v4probe]=specs/metaworld_door_drawer.yaml
 POLICIES[v4probe]=none,all
 SEEDS[v4probe]=2
 RUN_DIR[v4probe]=runs/compare/v4-iql/metaworld-door-drawer
-EXTRA[v4probe]="--ensemble 2"
+EXTRA[v4probe]="--ensemble 4"
+# The learner rule's probe (RESULTS, "The learner"): the Q-maximising IQL on the same two policies.
+SPEC[v4qmax]=specs/metaworld_door_drawer.yaml
+POLICIES[v4qmax]=none,all
+SEEDS[v4qmax]=2
+RUN_DIR[v4qmax]=runs/compare/v4-iql-sparse-qmax/metaworld-door-drawer
+CONF[v4qmax]=experiments/learner/iql_sparse_qmax.yaml
+EXTRA[v4qmax]="--ensemble 4"
 # The five main Meta-World policies as two processes on disjoint runs of one run dir (one core
 # each): the policies without rescoring, and the two weighted by the critic.
 SPEC[main]=specs/metaworld_door_drawer_scripted.yaml
@@ -115,7 +122,7 @@ CONF[pmbudget32]=experiments/learner/iql_grid_fp32.yaml
 EXTRA[pmbudget32]="--steps 50000"
 
 grids=("$@")
-[ ${#grids[@]} -eq 0 ] && grids=(v4probe main mainweighted pointmaze table9 unlabeled learned pmlearned pmrce umlearned umrce cqlpeer mwbudget pmbudget)
+[ ${#grids[@]} -eq 0 ] && grids=(v4probe v4qmax main mainweighted pointmaze table9 unlabeled learned pmlearned pmrce umlearned umrce cqlpeer mwbudget pmbudget)
 for g in "${grids[@]}"; do
   if [ -z "${SPEC[$g]:-}" ]; then
     echo "unknown grid '$g' (expected: ${!SPEC[*]})" >&2
