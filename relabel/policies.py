@@ -206,6 +206,11 @@ def share_uds(ctx: Context, task: int, params: Any = None) -> TaskPlan:
     otherwise the environment's own terminals are kept.
     """
     own, others = _own_and_others(ctx, task)
+    return _uds_plan(ctx, task, own, others)
+
+
+def _uds_plan(ctx: Context, task: int, own: np.ndarray, others: np.ndarray) -> TaskPlan:
+    """``others`` shared with task ``task``'s minimum reward (terminal as ``share_uds`` says)."""
     rewards = np.full(len(others), ctx.reward_min[task], dtype=np.float32)
     terminals = np.zeros(len(others), bool) if ctx.success_terminates else ctx.terminals[others]
     return _plan(ctx, own, others, rewards, terminals)
@@ -244,10 +249,7 @@ def share_filtered(ctx: Context, task: int, params: Any) -> TaskPlan:
         raise SourceError(f"policy 'uds_filtered': every row shared to task {task} is a success, so its "
                           f"shared data cannot reach success_rate {params.success_rate}")
     rng = np.random.default_rng([params.seed, task])
-    others = others[filtered_rows(successes, params.success_rate, rng)]
-    rewards = np.full(len(others), ctx.reward_min[task], dtype=np.float32)
-    terminals = np.zeros(len(others), bool) if ctx.success_terminates else ctx.terminals[others]
-    return _plan(ctx, own, others, rewards, terminals)
+    return _uds_plan(ctx, task, own, others[filtered_rows(successes, params.success_rate, rng)])
 
 
 def plan_task(kind: str, ctx: Context, task: int, params: PolicyModel | None = None) -> TaskPlan:

@@ -273,8 +273,16 @@ def read_round_weights(out: Path, policy: str, task: str, k: int,
         weights = pq.read_table(path, columns=["weight"]).column(0).to_numpy()
     except (pa.ArrowInvalid, KeyError, OSError) as err:
         raise OutputError(f"{path}: not a readable round file ({str(err).splitlines()[0]})") from None
-    bad = ~(np.isfinite(weights) & (weights >= 0) & (weights <= 1))
-    if bad.any():
-        raise OutputError(f"{path}: weight: {int(bad.sum())} values outside [0, 1] or not finite (first "
-                          f"{float(weights[bad][0])!r} at row {int(np.flatnonzero(bad)[0])}); rescore again")
+    problem = weights_problem(weights, "weight")
+    if problem:
+        raise OutputError(f"{path}: {problem}")
     return weights
+
+
+def weights_problem(weights: np.ndarray, column: str) -> str | None:
+    """What is wrong with a round's weights (values outside [0, 1] or not finite), or None."""
+    bad = ~(np.isfinite(weights) & (weights >= 0) & (weights <= 1))
+    if not bad.any():
+        return None
+    return (f"{column}: {int(bad.sum())} values outside [0, 1] or not finite (first "
+            f"{float(weights[bad][0])!r} at row {int(np.flatnonzero(bad)[0])}); rescore again")

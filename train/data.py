@@ -186,6 +186,8 @@ def apply_round(dataset: Dataset, round_index: int) -> None:
     Raises:
         DataError: the round was made for another build of the folder (it was rebuilt since).
     """
+    from relabel.rounds import weights_problem
+
     if round_index:
         folder = round_dir(dataset.out_dir, dataset.policy, round_index, dataset.rounds_root)
         _relabel_check(_check_round, folder, dataset.manifest, round_index)
@@ -209,10 +211,9 @@ def apply_round(dataset: Dataset, round_index: int) -> None:
             values = _read_column(path, name).astype(np.float32)
             if values.shape != rows.order.shape:
                 raise DataError(f"{path}: {values.shape[0]} weights for {rows.order.shape[0]} rows")
-            bad = ~(np.isfinite(values) & (values >= 0) & (values <= 1))
-            if bad.any():
-                raise DataError(f"{path}: {name}: {int(bad.sum())} values outside [0, 1] or not finite (first "
-                                f"{float(values[bad][0])!r} at row {int(np.flatnonzero(bad)[0])}); rescore again")
+            problem = weights_problem(values, name)
+            if problem:
+                raise DataError(f"{path}: {problem}")
         weights = _read_column(path, column).astype(np.float32)
         rows.weights = weights[rows.order]
         rewards = _read_column(path, "reward").astype(np.float32) if "reward" in names else rows.file_rewards

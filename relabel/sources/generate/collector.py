@@ -30,8 +30,9 @@ different thread count or CPU may change float rounding in the learner's updates
 from __future__ import annotations
 
 import contextlib
+import copy
+import io
 import json
-import os
 import pickle
 import random
 import time
@@ -40,7 +41,10 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
+
+from relabel.writers import write_bytes
 
 EVAL_SEED = 10_000
 STATE_VERSION = 1
@@ -194,25 +198,16 @@ def evaluate_policy(model: Any, make_env: Callable[[], Any], episodes: int) -> t
     return float(np.mean(successes)), float(np.mean(returns))
 
 
-def _atomic(path: Path, write: Callable[[Path], object]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    write(tmp)
-    os.replace(tmp, path)
-
-
-def _save_episodes(path: Path, episodes: list[Episode]) -> None:
+def _episodes_bytes(episodes: list[Episode]) -> bytes:
     arrays: dict[str, Any] = {}
     for i, ep in enumerate(episodes):
         for name in ("observations", "actions", "rewards", "terminations", "truncations"):
             arrays[f"{i}/{name}"] = getattr(ep, name)
         for k, v in ep.infos.items():
             arrays[f"{i}/info/{k}"] = v
-
-    def write(tmp: Path) -> None:
-        with open(tmp, "wb") as f:
-            np.savez(f, **arrays)
-
-    _atomic(path, write)
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return buf.getvalue()
 
 
 def _load_episodes(path: Path) -> list[Episode]:
@@ -250,51 +245,31 @@ class _Checkpoints:
         new = recorder.done[saved:]
         if new:
             name = f"episodes{len(chunks):05d}.npz"
-            _save_episodes(self.folder / name, new)
+            write_bytes(self.folder / name, _episodes_bytes(new))
             chunks = [*chunks, [name, len(new)]]
-        _atomic(self.folder / "model.zip", lambda p: _save_zip(model, p))
-        _atomic(self.folder / "buffer.pkl", lambda p: _save_buffer(model, p))
+        model_zip = io.BytesIO()
+        model.save(model_zip)  # sb3 writes its zip to a file object as well as to a path
+        write_bytes(self.folder / "model.zip", model_zip.getvalue())
+        write_bytes(self.folder / "buffer.pkl", pickle.dumps(model.replay_buffer, protocol=pickle.HIGHEST_PROTOCOL))
         rngs = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(),
                 "python": random.getstate(), "env": env_rng, "last_obs": last_obs,
                 "actions": model.action_space.np_random.bit_generator.state}
-        _atomic(self.folder / "rng.pkl", lambda p: p.write_bytes(pickle.dumps(rngs)))
+        write_bytes(self.folder / "rng.pkl", pickle.dumps(rngs))
         state = {"identity": self.identity, "version": STATE_VERSION, "chunks": chunks,
                  "curve": curve, "steps": int(model.num_timesteps)}
-        _atomic(self.folder / "state.json", lambda p: p.write_text(json.dumps(state)))
+        write_bytes(self.folder / "state.json", json.dumps(state).encode())
         return chunks
 
 
-def _save_zip(model: Any, path: Path) -> None:
-    # sb3's save appends ".zip" to names without it; write to a plain name and move it here.
-    model.save(str(path) + ".zip")
-    os.replace(str(path) + ".zip", path)
+class _RngAtReset(gym.Wrapper):
+    """Remembers the env generator's state just before each unseeded reset (for resuming)."""
 
+    state_before_reset: Any = None
 
-def _save_buffer(model: Any, path: Path) -> None:
-    with open(path, "wb") as f:
-        pickle.dump(model.replay_buffer, f, protocol=pickle.HIGHEST_PROTOCOL)
-
-
-class _RngAtReset:
-    """Wraps an env to remember its generator's state just before each reset (for resuming)."""
-
-    def __new__(cls, env: Any) -> Any:
-        import copy
-
-        import gymnasium as gym
-
-        class Wrapper(gym.Wrapper):
-            state_before_reset: Any = None
-
-            def reset(self, **kwargs: Any) -> Any:
-                if kwargs.get("seed") is None:
-                    self.state_before_reset = copy.deepcopy(
-                        self.unwrapped.np_random.bit_generator.state)
-                else:
-                    self.state_before_reset = None
-                return self.env.reset(**kwargs)
-
-        return Wrapper(env)
+    def reset(self, **kwargs: Any) -> Any:
+        seeded = kwargs.get("seed") is not None
+        self.state_before_reset = None if seeded else copy.deepcopy(self.unwrapped.np_random.bit_generator.state)
+        return self.env.reset(**kwargs)
 
 
 def collect_replay(
