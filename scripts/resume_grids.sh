@@ -4,13 +4,17 @@
 # checkpoint, so running this again after an interruption continues where the grids stopped.
 # A grid that is already running (same spec and run folder) is not started twice.
 #
-#   bash scripts/resume_grids.sh [v4probe|v4qmax|main|mainweighted|pointmaze|table9|unlabeled|learned|pmlearned|pmrce|umlearned|umrce|cqlpeer|mwbudget|pmbudget|mwbudget32|pmbudget32 ...]
+#   bash scripts/resume_grids.sh [v4main|v4weighted|v4learned|v4own64|v4rescore1k|v4probe|v4qmax|main|mainweighted|pointmaze|table9|unlabeled|learned|pmlearned|pmrce|umlearned|umrce|cqlpeer|mwbudget|pmbudget|mwbudget32|pmbudget32 ...]
 #   (default: all but mwbudget32 and pmbudget32, the fp32 probes for CPUs without bf16 units)
 #
 # Meta-World: the results/v3 grids ran on the scripted stand-in data, which is now
 # specs/metaworld_door_drawer_scripted.yaml (main, mainweighted and the budget probes point at it);
 # table9 and learned resume on their specs' current data (the online learner's), in v4 folders.
 # The v3 runs of those two are reproduced from commit cbd74ab, the last before the data changed.
+#
+# From a git worktree pinned at a commit (so later commits never change a running grid), point at
+# an installed trainer and put the worktree first on the path:
+#   TRAIN=/path/to/clone/.venv/bin/train PYTHONPATH=$PWD bash scripts/resume_grids.sh v4main
 #
 # Logs: runs/logs/<grid>.log. Then collect the small files into results/ with
 #   python scripts/collect_results.py runs/compare/<folder> results/<version>/<name>
@@ -34,6 +38,35 @@ SEEDS[v4qmax]=2
 RUN_DIR[v4qmax]=runs/compare/v4-iql-sparse-qmax/metaworld-door-drawer
 CONF[v4qmax]=experiments/learner/iql_sparse_qmax.yaml
 EXTRA[v4qmax]="--ensemble 4"
+# The paper's comparison on the paper-way data (issue 29): the learner and budget of
+# experiments/learner/iql_v4.yaml, the five main policies as two processes on disjoint runs of
+# one run dir (one core each), then the baselines, the exposure control and the rescoring twin.
+V4=experiments/learner/iql_v4.yaml
+SPEC[v4main]=specs/metaworld_door_drawer.yaml
+POLICIES[v4main]=none,all,uds
+SEEDS[v4main]=10
+RUN_DIR[v4main]=runs/compare/v4-table1/metaworld-door-drawer
+CONF[v4main]=$V4
+SPEC[v4weighted]=specs/metaworld_door_drawer.yaml
+POLICIES[v4weighted]=cds,cuds
+SEEDS[v4weighted]=10
+RUN_DIR[v4weighted]=runs/compare/v4-table1/metaworld-door-drawer
+CONF[v4weighted]=$V4
+SPEC[v4learned]=specs/metaworld_door_drawer_learned.yaml
+POLICIES[v4learned]=reward_predictor,vice
+SEEDS[v4learned]=6
+RUN_DIR[v4learned]=runs/compare/v4-table1/metaworld-door-drawer-learned
+CONF[v4learned]=$V4
+SPEC[v4own64]=specs/metaworld_door_drawer.yaml
+POLICIES[v4own64]=none
+SEEDS[v4own64]=10
+RUN_DIR[v4own64]=runs/compare/v4-table1-own64/metaworld-door-drawer
+CONF[v4own64]=experiments/learner/iql_v4_own64.yaml
+SPEC[v4rescore1k]=specs/metaworld_door_drawer.yaml
+POLICIES[v4rescore1k]=cds,cuds
+SEEDS[v4rescore1k]=5
+RUN_DIR[v4rescore1k]=runs/compare/v4-table1-rescore1k/metaworld-door-drawer
+CONF[v4rescore1k]=experiments/learner/iql_v4_rescore1k.yaml
 # The five main Meta-World policies as two processes on disjoint runs of one run dir (one core
 # each): the policies without rescoring, and the two weighted by the critic.
 SPEC[main]=specs/metaworld_door_drawer_scripted.yaml
@@ -132,7 +165,7 @@ for g in "${grids[@]}"; do
     echo "$g: already running"
     continue
   fi
-  OMP_NUM_THREADS=1 nohup nice -n "${NICE[$g]:-0}" .venv/bin/train compare "${SPEC[$g]}" \
+  OMP_NUM_THREADS=1 nohup nice -n "${NICE[$g]:-0}" "${TRAIN:-.venv/bin/train}" compare "${SPEC[$g]}" \
     --policies "${POLICIES[$g]}" --seeds "${SEEDS[$g]}" --config "${CONF[$g]:-$CONFIG}" \
     --run-dir "${RUN_DIR[$g]}" --quiet ${EXTRA[$g]:-} > "runs/logs/$g.log" 2>&1 &
   echo "$g: started (pid $!, log runs/logs/$g.log)"
