@@ -116,7 +116,7 @@ def fit(
     rescore_every: Annotated[
         int | None, typer.Option(help="CUDS: rescore shared rows every K updates.")
     ] = None,
-    quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.")] = False,
 ) -> None:
     """Train multi-task CQL on one sharing policy, evaluate, checkpoint, export the critic."""
     from train.loop import fit as fit_run
@@ -154,7 +154,7 @@ def fit(
 def eval_run(
     run_dir: Annotated[Path, typer.Argument(help="A folder written by `train fit`.")],
     episodes: Annotated[int | None, typer.Option(help="Episodes per task.")] = None,
-    quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.")] = False,
 ) -> None:
     """Evaluate a run's latest checkpoint; writes RUN_DIR/eval.json."""
     from train.loop import evaluate_run
@@ -232,3 +232,7 @@ def compare(
 def main() -> None:
     """Console entry point."""
     app()
+
+
+if __name__ == "__main__":
+    main()
