@@ -25,6 +25,9 @@ app = typer.Typer(
 )
 err = Console(stderr=True)
 out = Console()
+# Choices shown as typer shows an enum's (`train compare --engine <local|ray>`); checked by the
+# library, so a bad value is its one-line error rather than a usage box.
+ENGINE_CHOICES = "<local|ray>"
 
 
 def _print_version(value: bool) -> None:
@@ -78,11 +81,17 @@ def row_progress(quiet: bool) -> Iterator[Callable[[str, int], Callable[[int], N
     )
 
     def start(description: str, total: int) -> Callable[[int], None]:
+        if not bar.live.is_started:
+            bar.start()
         task = bar.add_task(description, total=total)
         return lambda n: bar.advance(task, n)
 
-    with bar:
+    # Started by the first bar only: a bar with no rows prints a blank line (before an error, say).
+    try:
         yield start
+    finally:
+        if bar.live.is_started:
+            bar.stop()
 
 
 @app.command()
@@ -95,7 +104,7 @@ def build(
         bool, typer.Option("--download", help="Allow downloading a missing Minari dataset.")
     ] = False,
     engine: Annotated[str, typer.Option(
-        help="local (this process) or ray (each policy, or each task of a policy when the spec writes no HDF5, "
+        metavar=ENGINE_CHOICES, help="local (this process) or ray (each policy, or each task of a policy when the spec writes no HDF5, "
              "and each transitions shard, a Ray task; the relabel[ray] extra; the same files). On a cluster "
              "the workers write the driver's paths: a shared filesystem is needed.")] = "local",
     ray_address: Annotated[str | None, typer.Option(
@@ -111,6 +120,7 @@ def build(
                                   progress=progress, engine=Engine(engine, ray_address, workers))
     where = out_dir or manifest["spec"]["output"]["dir"]
     _print_policies(manifest, title=f"{'plan (dry run)' if dry_run else 'built'}: {where}")
+    _print_source(manifest)
     if manifest.get("note"):
         out.print(Text(manifest["note"]), style="dim")
 
@@ -136,6 +146,7 @@ def inspect(
             if policy in manifest["policies"]:
                 manifest["policies"][policy]["rounds"] = read_rounds(out_dir, policy, rounds)
     _print_policies(manifest, title=f"{out_dir} (spec {manifest['spec']['name']})")
+    _print_source(manifest)
     _print_rounds(manifest)
     if damaged:
         more = f" (and {len(damaged) - 1} more damaged files)" if len(damaged) > 1 else ""
@@ -156,8 +167,8 @@ def rescore(
     steps: Annotated[int, typer.Option(help="Training steps since the previous round (for tau).")] = 1,
     rounds_dir: Annotated[Path | None, typer.Option(
         help="Write rounds here (a run's own folder) instead of OUT/<policy>/rounds.")] = None,
-    engine: Annotated[str, typer.Option(help="local (this process) or ray (Ray Data; the relabel[ray] extra).")
-                      ] = "local",
+    engine: Annotated[str, typer.Option(
+        metavar=ENGINE_CHOICES, help="local (this process) or ray (Ray Data; the relabel[ray] extra).")] = "local",
     ray_address: Annotated[str | None, typer.Option(
         help="--engine ray: the cluster to join (default $RAY_ADDRESS; neither: a local Ray instance).")] = None,
     workers: Annotated[int, typer.Option(help="--engine ray: scoring actors (CPUs of a local instance).")] = 2,
@@ -179,7 +190,9 @@ def rescore(
 @app.command()
 def export(
     out_dir: Annotated[Path, typer.Argument(help="A build folder.")],
-    fmt: Annotated[str, typer.Option("--format", help="parquet, hdf5, d4rl (a D4RL file per task) or minari.")],
+    fmt: Annotated[str, typer.Option(
+        "--format", help="parquet, hdf5, d4rl (a D4RL file per task), minari or lerobot (a LeRobot v3 dataset "
+        "per policy).")],
     dest: Annotated[Path | None, typer.Option(help="Where to write (default: the build folder).")] = None,
     policy: Annotated[list[str] | None, typer.Option(help="Only these policies (repeatable).")] = None,
     weights: Annotated[str, typer.Option(
@@ -193,15 +206,18 @@ def export(
     minari_format: Annotated[str, typer.Option(
         help="minari: Minari's storage, hdf5, arrow or parquet (default root OUT/minari, or OUT/minari-<storage>).")]
         = "hdf5",
+    fps: Annotated[int, typer.Option(help="lerobot: frames per second in meta/info.json (timestamp = frame / fps).")]
+        = 10,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.")] = False,
 ) -> None:
-    """Hand a build to other code: D4RL-key HDF5, Minari datasets, or Parquet, weighted or resampled."""
+    """Hand a build to other code: D4RL-key HDF5, Minari or LeRobot datasets, or Parquet, weighted or resampled."""
     from relabel.export import export_build
     from relabel.views import ExportWeights
 
     with errors(), row_progress(quiet) as progress:
         how = ExportWeights(weights, round, rounds_dir, copies, seed)
-        paths = export_build(out_dir, fmt, dest, policy, progress, weights=how, minari_format=minari_format)
+        paths = export_build(out_dir, fmt, dest, policy, progress, weights=how, minari_format=minari_format,
+                             fps=fps)
     for p in paths:
         typer.echo(p)  # plain: one path a line, never wrapped, for $(relabel export ...)
 
@@ -212,27 +228,59 @@ def _fmt(v: Any, pct: bool = False) -> str:
     return f"{100 * v:.1f}%" if pct else f"{v:g}"
 
 
-def _print_policies(manifest: dict[str, Any], title: str) -> None:
+def _show(title: str, cols: list[str], rows: list[list[str]], right: tuple[str, ...] = ()) -> None:
+    """A table. In a terminal: rich, as wide as the terminal, long cells folded onto more lines
+    (never cut). Piped or redirected: plain CSV under a ``# title`` line, which no width cuts."""
+    if not out.is_terminal:
+        import csv
+
+        sys.stdout.write(f"# {title}\n")
+        writer = csv.writer(sys.stdout, lineterminator="\n")
+        writer.writerow(cols)
+        writer.writerows(rows)
+        sys.stdout.flush()
+        return
     t = Table(title=Text(title))
+    for col in cols:
+        t.add_column(col, justify="right" if col in right else "left", overflow="fold")
+    for row in rows:
+        t.add_row(*row)
+    out.print(t)
+
+
+def _print_policies(manifest: dict[str, Any], title: str) -> None:
     stats = [s for entry in manifest["policies"].values() for s in entry["tasks"].values()]
     unlabeled = any(s.get("rows_unlabeled") for s in stats)  # the column only where there are such rows
     # Short headers keep the table whole in an 80-column terminal.
     cols = ["policy", "task", "own", "shared", *(["unlab."] if unlabeled else []), "own r sum", "shared r sum",
             "shared ok"]
-    for col in cols:
-        t.add_column(col, justify="left" if col in ("policy", "task") else "right")
+    rows = []
     for kind, entry in manifest["policies"].items():
         for name, s in entry["tasks"].items():
             extra = [_fmt(s.get("rows_unlabeled"))] if unlabeled else []
-            t.add_row(kind, name, _fmt(s.get("rows_own")), _fmt(s.get("rows_shared")), *extra,
-                      _fmt(s.get("reward_sum_own")), _fmt(s.get("reward_sum_shared")),
-                      _fmt(s.get("oracle_success_shared"), pct=True))
-    out.print(t)
+            rows.append([kind, name, _fmt(s.get("rows_own")), _fmt(s.get("rows_shared")), *extra,
+                         _fmt(s.get("reward_sum_own")), _fmt(s.get("reward_sum_shared")),
+                         _fmt(s.get("oracle_success_shared"), pct=True)])
+    _show(title, cols, rows, right=tuple(cols[2:]))
     notes = "shared ok: share of shared rows truly successful for the task (oracle)"
     if unlabeled:
         notes += "; unlab.: shared rows owned by no task"
     out.print(notes, style="dim")
     _print_predicted(manifest)
+
+
+def _print_source(manifest: dict[str, Any]) -> None:
+    """Say what the rows are; generated stand-in data in bold, so no one takes it for a dataset."""
+    data = manifest.get("source_data")
+    if data is None:  # a build made before manifests recorded it
+        from relabel.api import source_data
+        from relabel.spec import Spec
+
+        try:
+            data = source_data(Spec.model_validate(manifest["spec"]))
+        except (KeyError, ValueError):
+            return
+    out.print(Text(f"data: {data['note']}"), style="bold yellow" if data.get("generated") else "dim")
 
 
 def _print_predicted(manifest: dict[str, Any]) -> None:
@@ -241,13 +289,11 @@ def _print_predicted(manifest: dict[str, Any]) -> None:
             if "predicted_precision" in s]
     if not rows:
         return
-    t = Table(title=Text("learned rewards: predicted successes of shared rows vs the oracle"))
-    for col in ("policy", "task", "precision", "recall", "AUC"):
-        t.add_column(col, justify="left" if col in ("policy", "task") else "right")
-    for kind, name, s in rows:
-        t.add_row(kind, name, _fmt(s.get("predicted_precision"), pct=True), _fmt(s.get("predicted_recall"), pct=True),
-                  "-" if s.get("predicted_auc") is None else f"{s['predicted_auc']:.3f}")
-    out.print(t)
+    _show("learned rewards: predicted successes of shared rows vs the oracle",
+          ["policy", "task", "precision", "recall", "AUC"],
+          [[kind, name, _fmt(s.get("predicted_precision"), pct=True), _fmt(s.get("predicted_recall"), pct=True),
+            "-" if s.get("predicted_auc") is None else f"{s['predicted_auc']:.3f}"] for kind, name, s in rows],
+          right=("precision", "recall", "AUC"))
 
 
 def _print_rounds(manifest: dict[str, Any]) -> None:
@@ -260,31 +306,28 @@ def _print_rounds(manifest: dict[str, Any]) -> None:
         if any("mean_reward_shared" in s for r in rounds for s in r["tasks"].values()):
             _print_reward_rounds(kind, rounds)
             continue
-        t = Table(title=Text(f"{kind}: rescoring rounds"))
-        for col in ("round", "task", "kept mass", "weighted true success", "tau", "< 0.3", "> 0.7", "weights 0..1"):
-            t.add_column(col)
+        rows = []
         for r in rounds:
             for name, s in r["tasks"].items():
                 mass, tau, shares = s.get("mean_weight"), s.get("tau"), selection_shares(s)
                 low, high = ("-", "-") if shares is None else (f"{100 * shares[0]:.0f}%", f"{100 * shares[1]:.0f}%")
-                t.add_row(str(r["round"]), name, "-" if mass is None else f"{mass:.3f}",
-                          _fmt(s.get("oracle_success_weighted"), pct=True),
-                          "-" if tau is None else f"{tau:.2f}", low, high, _sparkline(s.get("histogram", [])))
-        out.print(t)
+                rows.append([str(r["round"]), name, "-" if mass is None else f"{mass:.3f}",
+                             _fmt(s.get("oracle_success_weighted"), pct=True),
+                             "-" if tau is None else f"{tau:.2f}", low, high, _sparkline(s.get("histogram", []))])
+        _show(f"{kind}: rescoring rounds", ["round", "task", "kept mass", "weighted true success", "tau", "< 0.3",
+                                            "> 0.7", "weights 0..1"], rows)
 
 
 def _print_reward_rounds(kind: str, rounds: list[dict[str, Any]]) -> None:
     """Rounds that rewrite rewards (VICE): the shared rows' mean reward and, against the oracle,
     precision and recall of the rows it rewards with 0.5 or more."""
-    t = Table(title=Text(f"{kind}: reward rounds"))
-    for col in ("round", "task", "positives", "mean shared reward", "precision", "recall"):
-        t.add_column(col)
+    rows = []
     for r in rounds:
         for name, s in r["tasks"].items():
             mean = s.get("mean_reward_shared")
-            t.add_row(str(r["round"]), name, _fmt(s.get("positives")), "-" if mean is None else f"{mean:.3f}",
-                      _fmt(s.get("precision"), pct=True), _fmt(s.get("recall"), pct=True))
-    out.print(t)
+            rows.append([str(r["round"]), name, _fmt(s.get("positives")), "-" if mean is None else f"{mean:.3f}",
+                         _fmt(s.get("precision"), pct=True), _fmt(s.get("recall"), pct=True)])
+    _show(f"{kind}: reward rounds", ["round", "task", "positives", "mean shared reward", "precision", "recall"], rows)
 
 
 def _sparkline(counts: list[int]) -> str:

@@ -25,10 +25,11 @@ from relabel.views import ExportWeights, task_view
 from relabel.writers import publish, remove_stale_temps, temp_name, write_all
 from relabel.writers.d4rl import D4RLWriter
 from relabel.writers.hdf5 import HDF5PolicyFile
+from relabel.writers.lerobot import LeRobotWriter, lerobot_name
 from relabel.writers.minari import MinariWriter, minari_id
 from relabel.writers.parquet import ParquetWriter
 
-FORMATS = ("parquet", "hdf5", "d4rl", "minari")
+FORMATS = ("parquet", "hdf5", "d4rl", "minari", "lerobot")
 #: Minari's storages (``data_format`` of minari 0.5) that ``--minari-format`` chooses from.
 MINARI_FORMATS = ("hdf5", "arrow", "parquet")
 
@@ -41,6 +42,7 @@ def export_build(
     progress: Callable[[str, int], Callable[[int], None]] | None = None,
     weights: ExportWeights | None = None,
     minari_format: str = "hdf5",
+    fps: int = 10,
 ) -> list[str]:
     """Write ``fmt`` files for the chosen policies of a build; returns the paths written.
 
@@ -49,11 +51,14 @@ def export_build(
         fmt: parquet (``<dest>/<policy>/<task>.parquet``), hdf5 (``<dest>/<policy>.hdf5``, a
             group per task), d4rl (``<dest>/<policy>/<task>.hdf5``, D4RL root keys) or minari
             (one dataset per policy and task under the Minari root ``dest``, default
-            ``OUT/minari``, or ``OUT/minari-<storage>`` for a storage other than HDF5).
-        dest: where to write; defaults to ``out`` (the Minari root above for Minari).
+            ``OUT/minari``, or ``OUT/minari-<storage>`` for a storage other than HDF5) or
+            lerobot (one LeRobot v3 dataset per policy, ``<dest>/<spec name>-<policy>``, default
+            ``OUT/lerobot``; :mod:`relabel.writers.lerobot`).
+        dest: where to write; defaults to ``out`` (the Minari or LeRobot root above for those).
         policies: a subset of the built policies; default all.
         weights: column or resample, and which round (default: column, latest round).
         minari_format: Minari's storage for ``minari``: hdf5, arrow or parquet.
+        fps: lerobot only: frames per second in ``info.json`` (timestamps are frame / fps).
     """
     from relabel.api import read_manifest
 
@@ -61,6 +66,8 @@ def export_build(
         raise OutputError(f"--format {fmt!r}: expected one of {', '.join(FORMATS)}")
     if minari_format not in MINARI_FORMATS:
         raise OutputError(f"--minari-format {minari_format!r}: expected one of {', '.join(MINARI_FORMATS)}")
+    if fps < 1:
+        raise OutputError(f"--fps {fps}: expected an integer >= 1")
     minari_root = dest or out / ("minari" if minari_format == "hdf5" else f"minari-{minari_format}")
     manifest = read_manifest(out)
     chosen = policies or list(manifest["policies"])
@@ -74,7 +81,8 @@ def export_build(
     how = weights or ExportWeights()
     written: list[str] = []
     for policy in chosen:
-        folders = {"parquet": (dest or out) / policy, "hdf5": dest or out, "d4rl": (dest or out / "d4rl") / policy}
+        folders = {"parquet": (dest or out) / policy, "hdf5": dest or out, "d4rl": (dest or out / "d4rl") / policy,
+                   "lerobot": dest or out / "lerobot"}
         remove_stale_temps(folders.get(fmt, minari_root))  # what killed exports left
         job = _Job(out, manifest, policy, how, how.round_of(out, policy), progress)
         if fmt == "parquet":
@@ -83,6 +91,8 @@ def export_build(
             written.append(_export_hdf5(job, dest or out))
         elif fmt == "d4rl":
             written += _export_d4rl(job, (dest or out / "d4rl") / policy)
+        elif fmt == "lerobot":
+            written.append(_export_lerobot(job, dest or out / "lerobot", fps))
         else:
             written += _export_minari(job, minari_root, minari_format)
     return written
@@ -199,3 +209,46 @@ def _export_minari(job: _Job, root: Path, data_format: str) -> list[str]:
         write_all(MinariWriter(root, dataset_id, description, env=env.spec, data_format=data_format), batches)
         paths.append(str(root / dataset_id))
     return paths
+
+
+def _export_lerobot(job: _Job, root: Path, fps: int) -> str:
+    """One LeRobot dataset of the policy; rescored policies get the per-frame scores sidecar."""
+    from relabel.manifest import policy_facts
+    from relabel.rounds import read_round_weights, read_rounds
+
+    final = root / lerobot_name(job.manifest["spec"]["name"], job.policy)
+    job.refuse_overwrite(final)
+    tasks = list(job.files)
+    binary = all(_binary_rewards(job.out / rel) for rel in job.files.values())
+    info = {"relabel": job.attrs()}
+    writer = LeRobotWriter(final, job.manifest["obs_dim"], job.manifest["act_dim"], tasks, fps, binary, info)
+    # The sidecar keys frames by position: only where every row is written once (--weights column).
+    rounds = [0] + sorted(int(r["round"]) for r in read_rounds(job.out, job.policy, job.how.rounds_dir))
+    scored = job.how.mode == "column" and "weight" in policy_facts(job.manifest, job.policy)["round_columns"]
+    try:
+        for i, (name, _, batches) in enumerate(job.tasks("lerobot")):
+            rows = writer.task(i)
+            write_all(rows, batches)
+            if scored:
+                keys = rows.keys()
+                for k in rounds:
+                    weights = read_round_weights(job.out, job.policy, name, k, job.how.rounds_dir)
+                    if len(weights) != keys.num_rows:
+                        raise OutputError(f"{job.policy}/{name}: round {k} has {len(weights)} weights "
+                                          f"for {keys.num_rows} rows")
+                    keys = keys.append_column(f"weight_round_{k}", pa.array(weights.astype("float32")))
+                writer.add_scores(keys)
+        writer.close()
+    except BaseException:
+        writer.abort()
+        raise
+    return str(final)
+
+
+def _binary_rewards(path: Path) -> bool:
+    """Every reward of a task file (copies or views labels) is 0 or 1: ``next.success`` is defined."""
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    rewards = pq.read_table(path, columns=["reward"]).column(0)
+    return bool(pc.all(pc.is_in(rewards, pa.array([0.0, 1.0], pa.float32()))).as_py() is not False)
