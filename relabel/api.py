@@ -130,10 +130,22 @@ def header(spec: Spec, spec_path: str, facts: SourceFacts) -> dict[str, Any]:
         "act_dim": facts.act_dim,
         "tasks": spec.task_names,
         "source_rows": facts.rows,
+        "source_data": source_data(spec),
         "oracle": facts.oracle,
         "build_id": new_build_id(),
         "policies": {},
     }
+
+
+def source_data(spec: Spec) -> dict[str, Any]:
+    """What the build's rows are, for the manifest and ``inspect``: generated on this machine
+    by one of relabel's generators (stand-in data, marked so) or read from a dataset."""
+    source = spec.source
+    if source.kind != "generate":
+        return {"generated": False, "note": f"read from a {source.kind} dataset"}
+    note = (f"generated data: relabel's {source.generator} generator made these rows on this machine; "
+            "a stand-in, not a published dataset")
+    return {"generated": True, "generator": source.generator, "note": note}
 
 
 def build(

@@ -13,6 +13,7 @@ downwards (towards negative y) and columns to the right (towards positive x).
 
 from __future__ import annotations
 
+import warnings
 from collections import deque
 from dataclasses import dataclass
 from typing import Any
@@ -23,6 +24,8 @@ import numpy as np
 Cell = tuple[int, int]
 
 WALL = 1
+#: gymnasium's note on a registered env with a newer version (its text starts with a colour code)
+OUT_OF_DATE = r".*The environment \S+ is out of date"
 
 
 def make_maze_env(env_id: str, max_episode_steps: int) -> Any:
@@ -46,13 +49,17 @@ def make_maze_env(env_id: str, max_episode_steps: int) -> Any:
     gymnasium_robotics = import_robotics()
 
     gym.register_envs(gymnasium_robotics)
-    return gym.make(
-        env_id,
-        continuing_task=True,
-        reset_target=False,
-        max_episode_steps=max_episode_steps,
-        disable_env_checker=True,
-    )
+    with warnings.catch_warnings():
+        # AntMaze v4 is D4RL's version, chosen on purpose; gymnasium's "is out of date, consider v5"
+        # note has nothing to act on (and came once per env made: each evaluation slot).
+        warnings.filterwarnings("ignore", message=OUT_OF_DATE, category=DeprecationWarning)
+        return gym.make(
+            env_id,
+            continuing_task=True,
+            reset_target=False,
+            max_episode_steps=max_episode_steps,
+            disable_env_checker=True,
+        )
 
 
 def metaworld_env(env_name: str, seed: int, max_episode_steps: int | None = None) -> Any:

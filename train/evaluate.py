@@ -201,9 +201,13 @@ class Evaluator:
         return self._runners[key]
 
     def run(
-        self, policy_fns: Sequence[PolicyFn], episodes: int, seed: int = 0, progress: bool = False
+        self, policy_fns: Sequence[PolicyFn], episodes: int, seed: int = 0,
+        progress: bool | Callable[[str, int], Callable[[], None] | None] = False,
     ) -> list[dict[str, float]]:
-        """Success rate per task of each policy, all on the same seeded episodes."""
+        """Success rate per task of each policy, all on the same seeded episodes.
+
+        ``progress``: a bar of its own (True), none (False), or ``start(label, episodes)`` giving
+        a callback per finished episode (the trainer's bar)."""
         _positive_int(episodes, "episodes")
         if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
             raise ValueError(f"seed: expected an integer >= 0, got {seed!r}")
@@ -255,16 +259,20 @@ class Evaluator:
 
 
 class _progress_bar:  # noqa: N801 - used like a function
-    """``bar(label, total)`` gives a tick callback, or None when progress is off."""
+    """``bar(label, total)`` gives a tick callback, or None when progress is off; a callable
+    ``enabled`` is used as ``bar`` itself (rows of a bar that is already live)."""
 
-    def __init__(self, enabled: bool) -> None:
+    def __init__(self, enabled: bool | Callable[[str, int], Callable[[], None] | None]) -> None:
         self.progress = None
-        if enabled:
+        self.given = enabled if callable(enabled) else None
+        if enabled is True:
             from rich.progress import Progress
 
             self.progress = Progress()
 
     def __enter__(self) -> Callable[[str, int], Callable[[], None] | None]:
+        if self.given is not None:
+            return self.given
         if self.progress is None:
             return lambda label, total: None
         self.progress.start()

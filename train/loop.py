@@ -228,6 +228,8 @@ def evaluate_run(run_dir: str | Path, episodes: int | None = None, progress: boo
     from train import evaluate as evaluation  # lazy: simulators are heavy imports
     from train.data import read_manifest
 
+    if episodes is not None and (isinstance(episodes, bool) or episodes < 1):
+        raise TrainError(f"--episodes {episodes}: expected at least 1 episode per task")
     folder = RunDir(Path(run_dir))
     run = folder.read_run()
     cfg = load_config(folder.path / "config.json")

@@ -78,6 +78,7 @@ class Trainer:
         self.sums: dict[str, torch.Tensor] = {}
         self.count = 0
         self.evaluator: Any = None
+        self._bar: Progress | None = None  # the live bar while training runs
         if any(run.state is not None for run in runs):
             self._restore()
         else:
@@ -114,7 +115,7 @@ class Trainer:
     def run(self) -> list[FitResult]:
         for run in self.runs:
             run.folder.metrics.touch()
-        bar = _progress_bar(self.progress)
+        bar = self._bar = _progress_bar(self.progress)
         try:
             with bar if bar is not None else nullcontext(), _deferred_interrupt() as interrupted:
                 task = bar.add_task("train", total=self.cfg.steps, completed=self.step, info="") if bar else None
@@ -188,7 +189,8 @@ class Trainer:
                 from train.evaluate import Evaluator  # lazy: simulators are heavy imports
 
                 self.evaluator = Evaluator(manifest)
-            results = self.evaluator.run(policies, episodes, evaluation_seed(manifest))
+            with _evaluation_rows(self._bar, self.step) as progress:
+                results = self.evaluator.run(policies, episodes, evaluation_seed(manifest), progress=progress)
         except ValueError as err:
             raise TrainError(f"manifest.json: {err}") from None
         for run, success in zip(self.runs, results, strict=True):
@@ -266,5 +268,26 @@ def evaluation_seed(manifest: dict[str, Any]) -> int:
 def _progress_bar(enabled: bool) -> Progress | None:
     if not enabled:
         return None
-    return Progress(TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+    return Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                     TextColumn("{task.fields[info]}"))  # fmt: skip
+
+
+@contextmanager
+def _evaluation_rows(bar: Progress | None, step: int) -> Iterator[Callable[[str, int], Callable[[], None]] | bool]:
+    """Episodes of an evaluation as rows of the training bar (one per task, removed when the
+    evaluation ends), so a long evaluation is not a bar standing still; False when quiet."""
+    if bar is None:
+        yield False
+        return
+    rows: list[Any] = []
+
+    def start(label: str, total: int) -> Callable[[], None]:
+        row = bar.add_task("eval", total=total, info=f"{label} episodes (step {step})")
+        rows.append(row)
+        return lambda: bar.advance(row)
+
+    try:
+        yield start
+    finally:
+        for row in rows:
+            bar.remove_task(row)

@@ -137,7 +137,8 @@ def test_evaluation_is_called_and_written(fake_out, tmp_path, monkeypatch):
         def __init__(self, manifest):
             self.manifest = manifest
 
-        def run(self, policy_fns, episodes, seed):
+        def run(self, policy_fns, episodes, seed, progress=False):
+            assert progress is False  # quiet: no rows on a bar
             return [fake_evaluate(fn, self.manifest, episodes, seed, False) for fn in policy_fns]
 
         def close(self):
@@ -157,6 +158,32 @@ def test_evaluation_is_called_and_written(fake_out, tmp_path, monkeypatch):
     assert result.success == doc["success"]
     evals = [r for r in read_metrics(run / "metrics.jsonl") if "success" in r]
     assert [r["step"] for r in evals] == [20, 40]
+
+
+def test_evaluation_shows_its_episodes_on_the_training_bar(fake_out, tmp_path, monkeypatch):
+    ticks = []
+
+    class FakeEvaluator:
+        def __init__(self, manifest):
+            self.tasks = manifest["tasks"]
+
+        def run(self, policy_fns, episodes, seed, progress=False):
+            assert callable(progress)  # rows of the live training bar, one per task
+            for task in self.tasks:
+                tick = progress(task, episodes)
+                for _ in range(episodes):
+                    tick()
+                    ticks.append(task)
+            return [{task: 0.0 for task in self.tasks} for _ in policy_fns]
+
+        def close(self):
+            pass
+
+    module = types.ModuleType("train.evaluate")
+    module.Evaluator = FakeEvaluator
+    monkeypatch.setitem(sys.modules, "train.evaluate", module)
+    fit(fake_out, "uds", tiny(eval_every=0, eval_episodes=3, steps=20), tmp_path / "run", progress=True)
+    assert len(ticks) == 3 * 3
 
 
 def test_config_file_errors_name_file_and_key(tmp_path):
