@@ -187,6 +187,9 @@ def build(
     # A streamed build reads only where episodes start here; the in-memory one the whole source.
     source = (open_stream(spec, out_dir, download, progress is not None, spec_path) if spec.output.stream
               else prepare(spec, download, progress is not None, spec_path))
+    if isinstance(source, Prepared):
+        cols = source.data.columns
+        check_disk(spec, out_dir, source.data.n_rows, cols.obs.shape[1], cols.actions.shape[1])
     make_folder(out_dir, "output folder")
     with build_lock(out_dir):
         (out_dir / MANIFEST).unlink(missing_ok=True)
@@ -204,6 +207,31 @@ def build(
         }
         write_json(out_dir / MANIFEST, manifest)
     return manifest
+
+
+def check_disk(spec: Spec, out_dir: Path, n_rows: int, obs_dim: int, act_dim: int) -> None:
+    """Refuse a build whose files cannot fit on the disk before anything is written.
+
+    The estimate is an upper bound, uncompressed: policy ``none`` writes each source row once,
+    every other policy each row once per task; copies write every such row in each format
+    (Minari's where its root is), views the transitions once and a label row per such row.
+    """
+    from relabel.capacity import LABEL_BYTES, disk_problem, row_bytes
+
+    tasks = len(spec.tasks)
+    rows = sum(n_rows if p.kind == "none" else tasks * n_rows for p in spec.sharing)
+    size = row_bytes(obs_dim, act_dim)
+    if spec.output.layout == "views":
+        needs = {out_dir: n_rows * size + rows * LABEL_BYTES}
+    else:
+        here = [f for f in spec.output.formats if f != "minari" or not spec.output.minari_root]
+        needs = {out_dir: rows * size * len(here)}
+        if "minari" in spec.output.formats and spec.output.minari_root:
+            needs[Path(spec.output.minari_root)] = rows * size
+    for folder, needed in needs.items():
+        problem = disk_problem(folder, needed, f"the build ({rows} rows of {size} bytes)")
+        if problem:
+            raise OutputError(f"{folder}: {problem}; free space or build elsewhere")
 
 
 def dry_run_plan(spec: Spec, download: bool, spec_path: str) -> dict[str, Any]:

@@ -131,23 +131,28 @@ def inspect(
     rounds: Annotated[Path | None, typer.Option(
         help="A training run's rounds folder (RUN_DIR/rounds) to show instead of the build's.")] = None,
     policy: Annotated[str, typer.Option(help="Policy of --rounds.")] = "cuds",
+    fast: Annotated[bool, typer.Option("--fast", help="Check file sizes only, not their content hashes.")] = False,
 ) -> None:
-    """Per policy and task: rows own/shared, reward sums, oracle success of shared rows, rounds."""
+    """Per policy and task: rows own/shared, reward sums, oracle success of shared rows, rounds;
+    every file of the build and its rounds checked against its recorded size and sha256."""
     from relabel import api
     from relabel.manifest import damaged_files
-    from relabel.rounds import read_rounds
+    from relabel.rounds import damaged_rounds, read_rounds
 
     with errors():
         manifest = api.read_manifest(out_dir)
-        damaged = damaged_files(out_dir, manifest)
+        damaged = damaged_files(out_dir, manifest, full=not fast)
         if rounds is not None:
             for entry in manifest["policies"].values():
                 entry["rounds"] = []
             if policy in manifest["policies"]:
                 manifest["policies"][policy]["rounds"] = read_rounds(out_dir, policy, rounds)
+        damaged += damaged_rounds(out_dir, manifest, not fast, rounds, policy if rounds is not None else None)
     _print_policies(manifest, title=f"{out_dir} (spec {manifest['spec']['name']})")
     _print_source(manifest)
     _print_rounds(manifest)
+    out.print("--fast: checked file sizes only, not content (sha256)" if fast
+              else "checked: every file's size and sha256", style="dim")
     if damaged:
         more = f" (and {len(damaged) - 1} more damaged files)" if len(damaged) > 1 else ""
         _fail(f"{damaged[0]}{more}: the build is damaged; rebuild it", 2)

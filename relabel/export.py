@@ -20,9 +20,10 @@ from relabel.errors import OutputError
 from relabel.eval_env import evaluation_env
 from relabel.layout import is_views
 from relabel.manifest import make_folder, verify_build_files
+from relabel.rounds import find_round
 from relabel.table import effective_schema
 from relabel.views import ExportWeights, task_view
-from relabel.writers import publish, remove_stale_temps, temp_name, write_all
+from relabel.writers import discard, publish, remove_stale_temps, temp_name, write_all
 from relabel.writers.d4rl import D4RLWriter
 from relabel.writers.hdf5 import HDF5PolicyFile
 from relabel.writers.lerobot import LeRobotWriter, lerobot_name
@@ -74,17 +75,17 @@ def export_build(
     unknown = [p for p in chosen if p not in manifest["policies"]]
     if unknown:
         raise OutputError(f"{out}: policy {unknown[0]!r} was not built")
-    for policy in chosen:  # before writing anything: a damaged build exports nothing
-        verify_build_files(out, policy, manifest)
+    how = weights or ExportWeights()
+    rounds = _verified_rounds(out, manifest, chosen, how)  # before writing anything
     if dest is not None:
         make_folder(dest, "--dest")
-    how = weights or ExportWeights()
+    how.check_capacity(out, manifest, chosen, dest or out)
     written: list[str] = []
     for policy in chosen:
         folders = {"parquet": (dest or out) / policy, "hdf5": dest or out, "d4rl": (dest or out / "d4rl") / policy,
                    "lerobot": dest or out / "lerobot"}
         remove_stale_temps(folders.get(fmt, minari_root))  # what killed exports left
-        job = _Job(out, manifest, policy, how, how.round_of(out, policy), progress)
+        job = _Job(out, manifest, policy, how, rounds[policy], progress)
         if fmt == "parquet":
             written += _export_parquet(job, (dest or out) / policy)
         elif fmt == "hdf5":
@@ -96,6 +97,18 @@ def export_build(
         else:
             written += _export_minari(job, minari_root, minari_format)
     return written
+
+
+def _verified_rounds(out: Path, manifest: dict[str, Any], chosen: list[str], how: ExportWeights) -> dict[str, int]:
+    """The weights round each policy's export carries, its files and the build's verified: a
+    damaged build or round exports nothing."""
+    rounds = {}
+    for policy in chosen:
+        verify_build_files(out, policy, manifest)
+        rounds[policy] = how.round_of(out, policy)
+        if rounds[policy]:
+            find_round(out, policy, rounds[policy], how.rounds_dir, manifest)
+    return rounds
 
 
 @dataclass(frozen=True)
@@ -118,12 +131,13 @@ class _Job:
         return {**meta, "task": task} if task is not None else meta
 
     def refuse_overwrite(self, final: Path) -> None:
-        """An export that differs from the build's files must not replace one of them."""
-        if self.how.is_copy(self.round):
-            return
-        built = self.manifest["policies"][self.policy]["files"]
-        paths = [v for v in built.values() if isinstance(v, str)]
-        paths += [p for v in built.values() if isinstance(v, dict) for p in v.values()]
+        """An export never replaces a file the build tracks (any policy's files, every recorded
+        identity), even with the same rows: its bytes would differ and the build be damaged."""
+        paths = list(self.manifest["file_identity"])
+        for entry in self.manifest["policies"].values():
+            built = entry["files"]
+            paths += [v for v in built.values() if isinstance(v, str)]
+            paths += [p for v in built.values() if isinstance(v, dict) for p in v.values()]
         if any(final.resolve() == (self.out / p).resolve() for p in paths):
             raise OutputError(f"{final}: would overwrite the build's own file; pass --dest")
 
@@ -167,7 +181,11 @@ def _copy_parquet(out: Path, files: dict[str, str], dest: Path) -> list[str]:
             continue
         final.parent.mkdir(parents=True, exist_ok=True)
         tmp = temp_name(final)
-        shutil.copyfile(out / rel, tmp)
+        try:
+            shutil.copyfile(out / rel, tmp)
+        except OSError as exc:  # its filename names the source, the failure is the copy's
+            discard(tmp)
+            raise OutputError(f"{final}: cannot write ({exc.strerror or exc}); nothing was published") from None
         publish(tmp, final)
         paths.append(str(final))
     return paths
@@ -190,6 +208,8 @@ def _export_hdf5(job: _Job, dest: Path) -> str:
 
 def _export_d4rl(job: _Job, dest: Path) -> list[str]:
     paths = []
+    for name in job.files:
+        job.refuse_overwrite(dest / f"{name}.hdf5")
     for name, n, batches in job.tasks("d4rl"):
         w = D4RLWriter(dest / f"{name}.hdf5", n, job.manifest["obs_dim"], job.manifest["act_dim"], job.attrs(name))
         write_all(w, batches)

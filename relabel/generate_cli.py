@@ -34,11 +34,12 @@ Quality = Annotated[
 
 def _run(generator: str, params: dict[str, Any], cache: Path | None, quiet: bool) -> None:
     from relabel.cli import one_line
+    from relabel.errors import RelabelError
     from relabel.sources.generate.cache import ensure_dataset
 
     try:
         path = ensure_dataset(generator, params, cache_root=cache, progress=not quiet)
-    except (ValueError, OSError) as exc:
+    except (ValueError, OSError, RelabelError) as exc:
         where = f"{exc.filename}: " if isinstance(exc, OSError) and exc.filename else ""
         message = f"{where}{exc.strerror}" if isinstance(exc, OSError) and exc.strerror else str(exc)
         _err.print(Text("error: ", style="red") + Text(one_line(message)), highlight=False, soft_wrap=True)

@@ -108,9 +108,40 @@ def _check_shape(manifest: Any, path: Path) -> None:
         raise OutputError(_where(path, "policies: missing or not an object"))
     for kind, entry in policies.items():
         _check_policy(path, kind, entry, tasks)
-    if not isinstance(manifest.get("file_identity", {}), dict):
-        raise OutputError(_where(path, "file_identity: not an object"))
     _check_layout(manifest, path)
+    _check_integrity_fields(manifest, path)
+    _check_task_order(manifest, path)
+
+
+def _check_integrity_fields(manifest: dict[str, Any], path: Path) -> None:
+    """``build_id`` and ``file_identity`` (an entry per file readers use) are required: without
+    them no file or round could be checked, so a manifest that lacks them is not read at all."""
+    rebuild = "; rebuild the folder"
+    if not isinstance(manifest.get("build_id"), str) or not manifest["build_id"]:
+        raise OutputError(_where(path, "build_id: missing (rounds could not be tied to this build)" + rebuild))
+    known = manifest.get("file_identity")
+    if not isinstance(known, dict) or not all(isinstance(v, dict) for v in known.values()):
+        raise OutputError(_where(path, "file_identity: missing or not an object (no file could be checked)" + rebuild))
+    for kind in manifest["policies"]:
+        for rel in policy_files(manifest, kind):
+            if rel not in known:
+                raise OutputError(_where(path, f"file_identity: no entry for {rel}" + rebuild))
+
+
+def _check_task_order(manifest: dict[str, Any], path: Path) -> None:
+    """``tasks`` in the order of the spec's tasks and of every policy's files and statistics:
+    a task's index is its one-hot, its critic input and its rows' ``source_task``."""
+    tasks = manifest["tasks"]
+    spec_tasks = manifest["spec"].get("tasks")
+    orders = {"spec.tasks": [t.get("name") for t in spec_tasks if isinstance(t, dict)]
+              if isinstance(spec_tasks, list) else tasks}
+    for kind, entry in manifest["policies"].items():
+        orders[f"policies.{kind}.files.parquet"] = list(entry["files"]["parquet"])
+        orders[f"policies.{kind}.tasks"] = list(entry["tasks"])
+    for where, order in orders.items():
+        if order != tasks:
+            raise OutputError(_where(path, f"tasks: {tasks} are not in the order of {where} ({order}); "
+                                           "rebuild the folder"))
 
 
 def _check_layout(manifest: dict[str, Any], path: Path) -> None:
@@ -126,6 +157,10 @@ def _check_layout(manifest: dict[str, Any], path: Path) -> None:
     if (not isinstance(shards, list) or not shards or not all(isinstance(s, str) for s in shards)
             or not all(isinstance(c, int) and not isinstance(c, bool) and c > 0 for c in counts)):
         raise OutputError(_where(path, "transitions: a views build needs {shards: [paths], shard_rows, rows}"))
+    size, rows = int(entry["shard_rows"]), int(entry["rows"])  # type: ignore[index]
+    if not (len(shards) - 1) * size < rows <= len(shards) * size:
+        raise OutputError(_where(path, f"transitions: {len(shards)} shards of {size} rows cannot hold {rows} rows; "
+                                       "rebuild the folder"))
 
 
 def _check_policy(path: Path, kind: str, entry: Any, tasks: list[str]) -> None:
@@ -216,18 +251,20 @@ def policy_files(manifest: dict[str, Any], policy: str) -> list[str]:
     return [entry["files"]["parquet"][t] for t in manifest["tasks"]] + shard_paths(manifest)
 
 
-def _check_file(out: Path, rel: str, ident: dict[str, Any] | None, full: bool) -> str | None:
-    """What is wrong with one recorded file, or None."""
+def check_file(out: Path, rel: str, ident: dict[str, Any] | None, full: bool, writer: str = "the build",
+               lister: str = "the manifest") -> str | None:
+    """What is wrong with one recorded file (``ident``: its :func:`file_identity`), or None:
+    missing, of another size or (``full``) of other content. A file without identity is wrong."""
     path = out / rel
     if not path.is_file():
-        return f"{path}: missing (the manifest lists it)"
-    if ident is None:
-        return None
+        return f"{path}: missing ({lister} lists it)"
+    if not isinstance(ident, dict):
+        return f"{path}: {lister} records no identity (bytes, sha256) for it"
     size = path.stat().st_size
     if size != ident.get("bytes"):
-        return f"{path}: {size} bytes, the build wrote {ident.get('bytes')}: the file was changed"
+        return f"{path}: {size} bytes, {writer} wrote {ident.get('bytes')}: the file was changed"
     if full and file_sha256(path) != ident.get("sha256"):
-        return f"{path}: content differs from what the build wrote (sha256 mismatch)"
+        return f"{path}: content differs from what {writer} wrote (sha256 mismatch)"
     return None
 
 
@@ -242,11 +279,16 @@ def _check_schema(out: Path, rel: str, manifest: dict[str, Any]) -> None:
         schema = pq.read_schema(path)
     except (OSError, pa.ArrowException) as exc:
         raise OutputError(f"{path}: not a readable Parquet file ({exc})") from None
-    if shard_paths(manifest) and rel not in shard_paths(manifest):  # a views label table
+    shards = shard_paths(manifest)
+    if shards and rel not in shards:  # a views label table
         missing = [c for c in LABEL_COLUMNS if c not in schema.names]
         if missing:
             raise OutputError(f"{path}: no column {missing[0]!r}")
         return
+    if rel in shards:
+        problem = _shard_problem(path, schema.metadata, shards.index(rel), manifest["transitions"]["shard_rows"])
+        if problem:
+            raise OutputError(problem)
     for col, key in (("obs", "obs_dim"), ("action", "act_dim")):
         if col not in schema.names:
             raise OutputError(f"{path}: no column {col!r}")
@@ -254,6 +296,16 @@ def _check_schema(out: Path, rel: str, manifest: dict[str, Any]) -> None:
         if size != manifest[key]:
             raise OutputError(f"{path}: column {col!r} has {size} values per row, the manifest's "
                               f"{key} says {manifest[key]}")
+
+
+def _shard_problem(path: Path, metadata: dict[bytes, bytes] | None, k: int, shard_rows: int) -> str | None:
+    """Shard ``k`` holds the source rows from ``k * shard_rows`` on: the rows label tables point
+    into. A reordered shard list or an edited ``shard_rows`` breaks that."""
+    first = (metadata or {}).get(b"first_row", b"?").decode(errors="replace")
+    if first == str(k * shard_rows):
+        return None
+    return (f"{path}: holds source rows from {first} on, but is shard {k} of {shard_rows} rows (from "
+            f"{k * shard_rows}): the shard list or shard_rows was changed; rebuild the folder")
 
 
 def verify_build_files(out: str | Path, policy: str, manifest: dict[str, Any] | None = None) -> None:
@@ -267,20 +319,36 @@ def verify_build_files(out: str | Path, policy: str, manifest: dict[str, Any] | 
     manifest = manifest if manifest is not None else read_manifest(out)
     known = manifest.get("file_identity") or {}
     for rel in policy_files(manifest, policy):
-        problem = _check_file(out, rel, known.get(rel), full=True)
+        problem = check_file(out, rel, known.get(rel), full=True)
         if problem:
             raise OutputError(problem + "; rebuild the folder")
         _check_schema(out, rel, manifest)
 
 
-def damaged_files(out: str | Path, manifest: dict[str, Any]) -> list[str]:
-    """Cheap check of every recorded file (present, recorded size): one line per problem."""
+def damaged_files(out: str | Path, manifest: dict[str, Any], full: bool = True) -> list[str]:
+    """Check of every recorded file (present, recorded size, and with ``full`` its content hash):
+    one line per problem."""
+    from relabel.layout import shard_paths
+
     out = Path(out)
     known = manifest.get("file_identity") or {}
-    rels = [r for p in manifest["policies"] for r in policy_files(manifest, p)]
+    rels = list(dict.fromkeys(r for p in manifest["policies"] for r in policy_files(manifest, p)))
     rels += [r for r in known if r not in rels]
-    problems = [_check_file(out, rel, known.get(rel), full=False) for rel in rels]
+    problems = [check_file(out, rel, known.get(rel), full=full) for rel in rels]
+    for k, rel in enumerate(shard_paths(manifest)):
+        if (out / rel).is_file():
+            problems.append(_shard_problem(out / rel, _metadata(out / rel), k, manifest["transitions"]["shard_rows"]))
     return [p for p in problems if p]
+
+
+def _metadata(path: Path) -> dict[bytes, bytes] | None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    try:
+        return pq.read_schema(path).metadata
+    except (OSError, pa.ArrowException):
+        return None
 
 
 # --- rounds ------------------------------------------------------------------------------------
@@ -291,13 +359,8 @@ def round_identity(manifest: dict[str, Any], policy: str, k: int) -> dict[str, A
 
 
 def check_round(folder: Path, manifest: dict[str, Any], k: int) -> None:
-    """Refuse a round folder that was not made for this build.
-
-    Builds without a ``build_id`` (made before rounds recorded it) are not checked.
-    """
-    ours = manifest.get("build_id")
-    if ours is None:
-        return
+    """Refuse a round folder whose ``round.json`` says it was made for another build."""
+    ours = manifest["build_id"]
     try:
         theirs = json.loads((folder / ROUND_FILE).read_text()).get("build_id")
     except (OSError, ValueError, AttributeError):
@@ -310,16 +373,62 @@ def check_round(folder: Path, manifest: dict[str, Any], k: int) -> None:
 
 
 def check_round_records(records: list[Any], manifest: dict[str, Any], where: Path) -> None:
-    """Refuse round records (a run's ``rounds.json``) made for another build."""
-    ours = manifest.get("build_id")
+    """Refuse round records (the manifest's or a run's ``rounds.json``) that are not records, or
+    were made for another build."""
+    ours = manifest["build_id"]
     for r in records:
-        if not isinstance(r, dict) or not isinstance(r.get("round"), int):
+        if not isinstance(r, dict) or isinstance(r.get("round"), bool) or not isinstance(r.get("round"), int) \
+                or not isinstance(r.get("tasks", {}), dict):
             raise OutputError(f"{where}: not a list of round records")
-        if ours is not None and r.get("build_id") != ours:
+        if r.get("build_id") != ours:
             raise OutputError(
                 f"{where}: round {r['round']} was made for another build (build "
                 f"{r.get('build_id') or 'unknown'}, this build is {ours}): rescore again"
             )
+
+
+def round_file_identity(folder: Path, manifest: dict[str, Any], policy: str) -> dict[str, Any]:
+    """The ``file_identity`` of a round record: per round file (relative to the round folder)
+    its :func:`file_identity`, plus ``task_sha256``, the content hash of the task file it scored,
+    which fixes the rows it matches and their order."""
+    files, known = manifest["policies"][policy]["files"]["parquet"], manifest["file_identity"]
+    return {f"{task}.parquet": {**file_identity(folder / f"{task}.parquet"),
+                                "task_sha256": known[files[task]]["sha256"]} for task in manifest["tasks"]}
+
+
+def round_problem(folder: Path, record: dict[str, Any], manifest: dict[str, Any], policy: str,
+                  full: bool = True) -> str | None:
+    """What is wrong with a recorded round's files, or None: the build's checks of
+    :func:`check_file` on each task's round file, plus the rows and content of the task file it
+    scored (a round of a rebuilt, edited or other task's file is refused)."""
+    k = record["round"]
+    if record.get("build_id") != manifest["build_id"]:
+        return f"{folder}: round {k} was made for another build; rescore again"
+    idents = record.get("file_identity")
+    if not isinstance(idents, dict):
+        return (f"{folder}: the record of round {k} has no file_identity (written before rounds recorded it); "
+                "rescore again")
+    files, known = manifest["policies"][policy]["files"]["parquet"], manifest["file_identity"]
+    for task in manifest["tasks"]:
+        rel, ident = f"{task}.parquet", idents.get(f"{task}.parquet")
+        problem = check_file(folder, rel, ident, full, writer=f"rescore round {k}", lister=f"round {k}'s record")
+        if problem or not isinstance(ident, dict):
+            return f"{problem}; rescore again"
+        scored = known[files[task]]
+        if ident.get("task_sha256") != scored.get("sha256"):
+            return f"{folder / rel}: round {k} was scored on another {files[task]} (other rows or order); rescore again"
+        if ident.get("rows") != scored.get("rows"):
+            return (f"{folder / rel}: round {k} has {ident.get('rows')} rows, {files[task]} has "
+                    f"{scored.get('rows')}; rescore again")
+    return None
+
+
+def verify_round(folder: Path, record: dict[str, Any], manifest: dict[str, Any], policy: str) -> None:
+    """:func:`round_problem` (content hashes included) and ``round.json``, as an OutputError."""
+    problem = round_problem(folder, record, manifest, policy)
+    if problem:
+        raise OutputError(problem)
+    check_round(folder, manifest, record["round"])
 
 
 class TaskSums:

@@ -106,11 +106,10 @@ def read_q_file(path: Path, tasks: list[str]) -> _Layout:
     if not path.is_file():
         raise OutputError(f"{path}: no such Q-values file")
     if path.suffix == ".npz":
-        with np.load(path) as z:
-            positional = {k: _vector(path, k, z[k]) for k in z.files}
+        positional = _load_numpy(path, lambda: _npz_vectors(path))
         return _Layout(path, _known(path, positional, tasks), {}, None)
     if path.suffix == ".npy":
-        matrix = np.load(path)
+        matrix = _numbers(path, "the array", _load_numpy(path, lambda: np.load(path, allow_pickle=False)))
         if matrix.ndim != 2 or matrix.shape[1] != len(tasks):
             raise OutputError(
                 f"{path}: shape {matrix.shape}, expected (source rows, {len(tasks)} tasks) in the build's task order"
@@ -121,15 +120,42 @@ def read_q_file(path: Path, tasks: list[str]) -> _Layout:
     raise OutputError(f"{path}: unknown Q-values file type (expected {', '.join(SUFFIXES)})")
 
 
+def _npz_vectors(path: Path) -> dict[str, np.ndarray]:
+    with np.load(path, allow_pickle=False) as z:
+        return {k: _vector(path, k, z[k]) for k in z.files}
+
+
+def _load_numpy(path: Path, load: Callable[[], Any]) -> Any:
+    """``load()`` of a NumPy file; a damaged or pickled one is an OutputError naming the file."""
+    import zipfile
+
+    try:
+        return load()
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile, KeyError) as exc:
+        pickled = "pickle" in str(exc)
+        why = "no arrays of numbers: object or pickled data is never loaded" if pickled else str(exc).split(". ")[0]
+        raise OutputError(f"{path}: not a readable {path.suffix} file of numbers ({why})") from None
+
+
+def _numbers(path: Path, what: str, arr: np.ndarray) -> np.ndarray:
+    if arr.dtype.kind not in "iuf":
+        raise OutputError(f"{path}: {what} holds {arr.dtype} values, expected numbers")
+    return arr
+
+
 def _read_parquet(path: Path, tasks: list[str]) -> _Layout:
     try:
         table = pq.read_table(path)
-    except pa.ArrowInvalid as exc:
+    except (pa.ArrowException, OSError) as exc:
         raise OutputError(f"{path}: not a Parquet file ({exc})") from None
     missing = [c for c in ("task", "q") if c not in table.column_names]
     if missing:
         raise OutputError(f"{path}: no column {missing[0]!r} (needs task and q, optionally row)")
     names = _task_names(path, table.column("task"), tasks)
+    for name in ("q", "row"):
+        kind = table.column(name).type if name in table.column_names else pa.float32()
+        if not (pa.types.is_integer(kind) or pa.types.is_floating(kind)):
+            raise OutputError(f"{path}: column {name!r} is {kind}, expected numbers")
     q = table.column("q").to_numpy()
     rows = table.column("row").to_numpy().astype(np.int64) if "row" in table.column_names else None
     positional: dict[str, np.ndarray] = {}
@@ -166,6 +192,7 @@ def _known(path: Path, values: dict[str, Any], tasks: list[str]) -> dict[str, An
 
 
 def _vector(path: Path, key: str, arr: np.ndarray) -> np.ndarray:
+    _numbers(path, key, arr)
     if arr.ndim != 1:
         raise OutputError(f"{path}: {key}: shape {arr.shape}, expected one Q-value per row")
     return arr

@@ -5,8 +5,12 @@ rewrites is the policy's ``round_columns`` fact (:mod:`relabel.registry`): cds/c
 weights, ``weight``, ``weight_scored``, ``q`` and ``delta`` (float32); vice rounds hold rewards,
 ``reward`` (own rows as built, shared rows the classifier's) and ``weight`` (the build's, so
 readers of weights read every round alike). A round is written into
-a temporary folder and renamed when every task is scored, then listed in the manifest; an
-interrupted rescore leaves earlier rounds as they were.
+a temporary folder and renamed when every task is scored; then its record, with the identity of
+every round file (:func:`relabel.manifest.round_file_identity`), is written atomically into the
+manifest (or a run's ``rounds.json``). Readers find rounds through the records only and verify
+each file before use, so a round is visible only once its record is committed: a folder without
+a record (a rescore killed between the two writes) is ignored, and removed by the next rescore.
+An interrupted rescore leaves earlier rounds as they were.
 """
 
 from __future__ import annotations
@@ -56,7 +60,9 @@ def read_rounds(out: Path, policy: str, rounds_dir: Path | None = None,
     if policy not in manifest["policies"]:
         raise OutputError(f"{out}: policy {policy!r} was not built (built: {list(manifest['policies'])})")
     if rounds_dir is None:
-        return list(manifest["policies"][policy].get("rounds") or [])
+        records = list(manifest["policies"][policy].get("rounds") or [])
+        check_round_records(records, manifest, out / "manifest.json")
+        return records
     path = rounds_dir / ROUNDS_FILE
     if not path.exists():
         return []
@@ -68,6 +74,63 @@ def read_rounds(out: Path, policy: str, rounds_dir: Path | None = None,
         raise OutputError(f"{path}: not a list of round records")
     check_round_records(records, manifest, path)
     return records
+
+
+def find_round(out: Path, policy: str, k: int, rounds_dir: Path | None = None,
+               manifest: dict[str, Any] | None = None) -> tuple[Path, dict[str, Any]]:
+    """Round ``k``'s folder and record, its files verified against the record.
+
+    Raises:
+        OutputError: no record of round ``k`` (a folder without one is not a round), or a round
+            file that is missing, changed, or made for other rows (see :func:`relabel.manifest.round_problem`).
+    """
+    from relabel.manifest import read_manifest, verify_round
+
+    manifest = manifest if manifest is not None else read_manifest(out)
+    records = {r["round"]: r for r in read_rounds(out, policy, rounds_dir, manifest)}
+    if k not in records:
+        raise OutputError(f"{policy}: no weights round {k} (rounds: {sorted(records) or 'none'})")
+    folder = round_dir(out, policy, k, rounds_dir)
+    verify_round(folder, records[k], manifest, policy)
+    return folder, records[k]
+
+
+def commit_round(out: Path, manifest: dict[str, Any], policy: str, record: dict[str, Any],
+                 rounds_dir: Path | None = None) -> dict[str, Any]:
+    """Make round ``record["round"]``, whose files are in place, visible: record the identity of
+    its files and write the records atomically (the manifest, or a run's ``rounds.json``)."""
+    from relabel.manifest import round_file_identity
+
+    k = record["round"]
+    record = {**record, "file_identity": round_file_identity(round_dir(out, policy, k, rounds_dir), manifest, policy)}
+    records = [r for r in read_rounds(out, policy, rounds_dir, manifest) if r["round"] != k]
+    _record_rounds(out, manifest, policy, sorted([*records, record], key=lambda r: r["round"]), rounds_dir)
+    return record
+
+
+def damaged_rounds(out: Path, manifest: dict[str, Any], full: bool = True, rounds_dir: Path | None = None,
+                   policy: str | None = None) -> list[str]:
+    """One line per recorded round whose files differ from its record: every policy's build rounds,
+    or with ``rounds_dir`` those of ``policy`` in a run's folder (``full``: content hashes too)."""
+    from relabel.manifest import round_problem
+
+    chosen = list(manifest["policies"]) if rounds_dir is None else [p for p in manifest["policies"] if p == policy]
+    problems = []
+    for kind in chosen:
+        for r in read_rounds(out, kind, rounds_dir, manifest):
+            problems.append(round_problem(round_dir(out, kind, r["round"], rounds_dir), r, manifest, kind, full))
+    return [p for p in problems if p]
+
+
+def remove_orphan_rounds(root: Path, records: list[dict[str, Any]]) -> list[Path]:
+    """Remove round folders under ``root`` that no record lists (a rescore stopped between
+    writing the files and the record); returns what was removed."""
+    recorded = {str(r["round"]) for r in records}
+    orphans = [p for p in root.iterdir() if p.is_dir() and p.name.isdigit() and p.name not in recorded] \
+        if root.is_dir() else []
+    for p in orphans:
+        shutil.rmtree(p)
+    return orphans
 
 
 def _policy_params(manifest: dict[str, Any], policy: str) -> dict[str, Any]:
@@ -127,6 +190,8 @@ def rescore_policy(
         rescored = [p for p in manifest["policies"] if policy_facts(manifest, p)["rescored"]]
         raise OutputError(f"policy {policy!r} is not rescored (rescored policies of this build: "
                           f"{', '.join(rescored) or 'none'})")
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+        raise OutputError(f"--steps {steps}: expected an integer >= 1 (training steps since the previous round)")
     params = _policy_params(manifest, policy)
     scorer: Callable[[_Round], Scorer]
     if policy_facts(manifest, policy)["round_input"] == "actions":  # VICE: rewards from a policy's actions
@@ -149,16 +214,34 @@ def rescore_policy(
         manifest = read_manifest(out)
         verify_build_files(out, policy, manifest)
         records = read_rounds(out, policy, rounds_dir, manifest)
-        k = round if round is not None else max((r["round"] for r in records), default=0) + 1
-        if k < 1:
-            raise OutputError(f"--round {k}: rounds start at 1 (round 0 is the build itself)")
+        k = _next_round(records, round)
         previous = {r["round"]: r for r in records}.get(k - 1)
+        if previous is not None:  # its tau running average carries on into this round
+            find_round(out, policy, k - 1, rounds_dir, manifest)
+        final = round_dir(out, policy, k, rounds_dir)
+        remove_orphan_rounds(final.parent, records)
         job = _Round(out, manifest, policy, k, params, previous, steps)
-        tasks = _write_round(job, round_dir(out, policy, k, rounds_dir), scorer(job), progress)
-        record = {"round": k, "steps": steps, "build_id": manifest.get("build_id"), **origin, "tasks": tasks}
-        records = sorted([r for r in records if r["round"] != k] + [record], key=lambda r: r["round"])
-        _record_rounds(out, manifest, policy, records, rounds_dir)
+        tasks = _write_round(job, final, scorer(job), progress)
+        record = {"round": k, "steps": steps, "build_id": manifest["build_id"], **origin, "tasks": tasks}
+        try:
+            record = commit_round(out, manifest, policy, record, rounds_dir)
+        except BaseException:
+            if k not in {r["round"] for r in records}:  # a new round without its record is no round
+                shutil.rmtree(final, ignore_errors=True)
+            raise
     return record
+
+
+def _next_round(records: list[dict[str, Any]], asked: int | None) -> int:
+    """The round to write: ``asked`` (an existing round again, or the next one), default the next."""
+    last = max((r["round"] for r in records), default=0)
+    k = asked if asked is not None else last + 1
+    if k < 1:
+        raise OutputError(f"--round {k}: rounds start at 1 (round 0 is the build itself)")
+    if k > last + 1:
+        done = sorted(r["round"] for r in records) or "none"
+        raise OutputError(f"--round {k}: the next round is {last + 1} (rounds: {done}); rounds are written in order")
+    return k
 
 
 @dataclass(frozen=True)
@@ -258,17 +341,14 @@ def _q_source(manifest: dict[str, Any], critic_path: str | Path | None, q_values
 def read_round_weights(out: Path, policy: str, task: str, k: int,
                        rounds_dir: Path | None = None) -> np.ndarray:
     """(m,) float32 weights of round k (round 0: the build's own ``weight`` column)."""
-    from relabel.manifest import check_round, read_manifest
+    from relabel.manifest import read_manifest
 
     if k == 0:  # the task's file (copies) or label table (views) as the manifest names it
         rel = read_manifest(out)["policies"][policy]["files"]["parquet"].get(task, f"{policy}/{task}.parquet")
         return pq.read_table(out / rel, columns=["weight"]).column(0).to_numpy()
 
-    folder = round_dir(out, policy, k, rounds_dir)
-    check_round(folder, read_manifest(out), k)
+    folder, _ = find_round(out, policy, k, rounds_dir)
     path = folder / f"{task}.parquet"
-    if not path.exists():
-        raise OutputError(f"{path}: no such round file")
     try:
         weights = pq.read_table(path, columns=["weight"]).column(0).to_numpy()
     except (pa.ArrowInvalid, KeyError, OSError) as err:

@@ -255,6 +255,14 @@ class Spec(_Strict):
     """Rows whose observations, actions or rewards hold NaN or inf: ``error`` refuses the
     source (naming the column and first row), ``drop`` leaves those rows out."""
 
+    @field_validator("observation")
+    @classmethod
+    def _keys_once(cls, v: list[str] | None) -> list[str] | None:
+        dup = sorted({k for k in v if v.count(k) > 1}) if v else []
+        if dup:
+            raise ValueError(f"key {dup[0]!r} listed twice")
+        return v
+
     @model_validator(mode="after")
     def _cross_fields(self) -> Spec:
         names = [t.name for t in self.tasks]
@@ -272,11 +280,27 @@ class Spec(_Strict):
             for i, task in enumerate(self.tasks):
                 if task.goal is None:
                     raise _FieldError(f"tasks[{i}].goal", "missing: this reward/split needs goals")
+        self._check_goals_in_maze()
         if isinstance(self.evaluation, MetaWorldEvaluation):
             missing = [n for n in names if n not in self.evaluation.envs]
             if missing:
                 raise _FieldError("evaluation.envs", f"no environment for task {missing[0]!r}")
         return self
+
+    def _check_goals_in_maze(self) -> None:
+        """Goals inside the maze, where the spec names it (a generated maze, a maze evaluation)."""
+        from relabel.mazes import GENERATOR_ROBOT, env_extent, maze_extent
+
+        extents = []
+        if isinstance(self.source, GenerateSource) and self.source.generator in GENERATOR_ROBOT:
+            extents.append(maze_extent(GENERATOR_ROBOT[self.source.generator], str(self.source.params.get("maze"))))
+        if isinstance(self.evaluation, MazeEvaluation):
+            extents.append(env_extent(self.evaluation.env_id))
+        for extent in (e for e in extents if e is not None):
+            for i, task in enumerate(self.tasks):
+                if task.goal is not None and not extent.contains(*task.goal):
+                    raise _FieldError(f"tasks[{i}].goal", f"({task.goal[0]:g}, {task.goal[1]:g}) is outside the "
+                                                          f"maze: {extent.describe()}")
 
     def _check_sources(self) -> None:
         per_source = isinstance(self.split, PerSource)
@@ -404,6 +428,20 @@ def _misspelt(errors: list[Any]) -> tuple[Any, str] | None:
     return None
 
 
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """safe_load, but a key given twice in one mapping is an error (YAML says keys are unique;
+    PyYAML would silently keep the last)."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+        seen = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=True)
+            if isinstance(key, str | int | float | bool) and key in seen:
+                raise yaml.constructor.ConstructorError(None, None, f"key {key!r} given twice", key_node.start_mark)
+            seen.add(key)
+        return super().construct_mapping(node, deep)
+
+
 def load_spec(path: str | Path) -> Spec:
     """Read and validate a YAML spec file.
 
@@ -423,7 +461,7 @@ def load_spec(path: str | Path) -> Spec:
         raise SpecError(str(path), "", f"not UTF-8 text (byte {raw[exc.start]:#04x} at offset "
                                         f"{exc.start})") from None
     try:
-        data = yaml.safe_load(text)
+        data = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 (a SafeLoader)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f"line {mark.line + 1}: " if mark is not None else ""

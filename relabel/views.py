@@ -50,6 +50,8 @@ class ExportWeights:
             raise OutputError(f"--weights {self.mode!r}: expected one of {', '.join(WEIGHT_MODES)}")
         if self.copies < 1:
             raise OutputError(f"--copies {self.copies}: expected an integer >= 1")
+        if self.seed < 0:
+            raise OutputError(f"--seed {self.seed}: expected an integer >= 0")
         if self.round is not None and self.round < 0:
             raise OutputError(f"--round {self.round}: expected 0 or more")
 
@@ -65,6 +67,24 @@ class ExportWeights:
         if self.round != 0 and self.round not in available:
             raise OutputError(f"{policy}: no weights round {self.round} (rounds: {available or 'none'})")
         return self.round
+
+    def check_capacity(self, out: Path, manifest: dict[str, Any], policies: list[str], dest: Path) -> None:
+        """Refuse an export that cannot fit, before anything is written: a resampled task is held
+        in memory whole (up to ``copies`` times its rows, with an index per row), and every
+        written row goes to ``dest``'s disk (uncompressed upper bounds, :mod:`relabel.capacity`)."""
+        from relabel.capacity import disk_problem, memory_problem, row_bytes
+
+        size = row_bytes(manifest["obs_dim"], manifest["act_dim"])
+        rows = [manifest["file_identity"][rel].get("rows") or 0
+                for p in policies for rel in manifest["policies"][p]["files"]["parquet"].values()]
+        copies = self.copies if self.mode == "resample" else 1
+        what = f"--copies {self.copies}: the export" if self.mode == "resample" else "the export"
+        problem = disk_problem(dest, copies * sum(rows) * size, f"{what} ({copies * sum(rows)} rows)")
+        if self.mode == "resample":
+            problem = memory_problem(copies * max(rows, default=0) * (size + 32), f"{what} of one task") or problem
+        if problem:
+            raise OutputError(f"{out}: {problem}; ask for fewer copies or policies" if self.mode == "resample"
+                              else f"{dest}: {problem}; free space or export elsewhere")
 
     def describe(self, k: int) -> dict[str, str]:
         """String metadata for the files an export writes."""

@@ -33,7 +33,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from train import cql, iql, rce
-from train.config import TrainConfig
+from train.config import ConfigError, TrainConfig
 from train.losses import Batch, clip_targets, squashed_sample
 from train.networks import ALL, StackedMLP
 
@@ -94,6 +94,42 @@ ALGORITHMS: dict[str, Algorithm] = {
 }
 
 
+def network_parameters(cfg: TrainConfig, obs_dim: int, act_dim: int, n_tasks: int) -> int:
+    """Parameters of one run's networks: the actor, twin critics and their targets, and the value
+    network of algorithms that have one (inputs: the state with a one-hot task id appended)."""
+
+    def mlp(widths: list[int]) -> int:
+        return sum((a + 1) * b for a, b in zip(widths[:-1], widths[1:], strict=False))
+
+    dx = obs_dim + n_tasks
+    total = mlp([dx, *cfg.actor_hidden, 2 * act_dim]) + 4 * mlp([dx + act_dim, *cfg.critic_hidden, 1])
+    if ALGORITHMS[cfg.algorithm].value_net:
+        total += mlp([dx, *cfg.critic_hidden, 1])
+    return total
+
+
+def check_network_memory(cfg: TrainConfig, obs_dim: int, act_dim: int, n_tasks: int, n_runs: int,
+                         device: str | torch.device) -> None:
+    """Refuse networks that cannot fit before they are allocated: 16 bytes a parameter (float32
+    weights, gradients and Adam's two moments) against the device's free memory.
+
+    Raises:
+        ConfigError: with the estimate and what is available.
+    """
+    from relabel.capacity import available_memory, size_text
+
+    needed = 16 * n_runs * network_parameters(cfg, obs_dim, act_dim, n_tasks)
+    device = torch.device(device)
+    have = torch.cuda.mem_get_info(device)[0] if device.type == "cuda" and torch.cuda.is_available() \
+        else available_memory()
+    if needed > have:
+        raise ConfigError(
+            f"actor_hidden {list(cfg.actor_hidden)}, critic_hidden {list(cfg.critic_hidden)}: the networks of "
+            f"{n_runs} run(s) would need about {size_text(needed)} of memory (weights, gradients, optimiser "
+            f"state), {size_text(have)} is available on {device}"
+        )
+
+
 class Agent:
     """``n_runs`` independent runs of ``cfg.algorithm`` trained in lockstep.
 
@@ -119,6 +155,7 @@ class Agent:
     ) -> None:
         self.cfg, self.algorithm = cfg, ALGORITHMS[cfg.algorithm]
         self.obs_dim, self.act_dim, self.n_tasks, self.n_runs = obs_dim, act_dim, n_tasks, n_runs
+        check_network_memory(cfg, obs_dim, act_dim, n_tasks, n_runs, device if device is not None else cfg.device)
         self.seeds = list(seeds) if seeds is not None else [cfg.seed + r for r in range(n_runs)]
         if len(self.seeds) != n_runs:
             raise ValueError(f"need {n_runs} seeds, got {len(self.seeds)}")

@@ -140,7 +140,9 @@ def export_critic(
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
-    torch.jit.save(module, str(tmp / "critic.pt"))
+    buffer = io.BytesIO()  # saved to a path, a failed write (a full disk) aborts the process
+    torch.jit.save(module, buffer)
+    atomic_write_bytes(tmp / "critic.pt", buffer.getvalue())
     (tmp / "critic.json").write_text(json.dumps(meta, indent=2) + "\n")
     old = path_dir.with_name(path_dir.name + ".old")
     if path_dir.exists():

@@ -54,7 +54,10 @@ class EngineKind(StrEnum):
 
 
 def _fail(err: Exception) -> NoReturn:
-    typer.echo(f"error: {err}", err=True)
+    if isinstance(err, OSError) and err.strerror:  # a run folder not writable, a full disk
+        where = f"{err.filename}: " if err.filename else ""
+        err = TrainError(f"{where}{err.strerror}")
+    typer.echo(f"error: {' '.join(str(err).split())}", err=True)
     raise typer.Exit(2)
 
 
@@ -139,7 +142,7 @@ def fit(
             cfg = make_config(profile.value, saved, **overrides)
         hook = relabel_rescore_hook(out, policy, folder) if cfg.rescore_every else None
         result = fit_run(out, policy, cfg, folder, resume, not quiet, hook)
-    except TrainError as err:
+    except (TrainError, OSError) as err:
         _fail(err)
     typer.echo(f"{result.run_dir}: {result.steps} updates")
     if result.success:
@@ -161,7 +164,7 @@ def eval_run(
 
     try:
         doc = evaluate_run(run_dir, episodes, progress=not quiet)
-    except TrainError as err:
+    except (TrainError, OSError) as err:
         _fail(err)
     for task, value in doc["success"].items():
         typer.echo(f"{task}: {value:.3f}")
@@ -218,7 +221,7 @@ def compare(
         result = run_compare(spec, names, seeds, cfg, run_dir, not quiet, ensemble or len(names),
                              command=shlex.join(["train", *[a for a in sys.argv[1:] if a != "--report-only"]]),
                              train=not report_only, engine=engine.value, ray_address=ray_address)
-    except TrainError as err:
+    except (TrainError, OSError) as err:
         _fail(err)
     for entry in result["policies"].values():
         avg = entry["average"]

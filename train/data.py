@@ -108,14 +108,12 @@ def round_dir(out_dir: str | Path, policy: str, round_index: int, root: Path | N
 
 
 def latest_round(out_dir: str | Path, policy: str, tasks: list[str], root: Path | None = None) -> int:
-    """Highest round whose weight files exist for every task; 0 when there is none."""
-    root = root or Path(out_dir) / policy / "rounds"
-    done = [
-        int(p.name)
-        for p in root.glob("*")
-        if p.name.isdigit() and all((p / f"{t}.parquet").is_file() for t in tasks)
-    ]
-    return max(done, default=0)
+    """Highest recorded round (the build's records, or the run's ``rounds.json`` under ``root``);
+    0 when there is none. A round folder without a record is not a round (see relabel.rounds)."""
+    from relabel.rounds import read_rounds
+
+    records = _relabel_check(read_rounds, Path(out_dir), policy, root)
+    return max((int(r["round"]) for r in records), default=0)
 
 
 def load_dataset(
@@ -163,18 +161,19 @@ def _verify_files(out_dir: Path, policy: str, manifest: dict[str, Any]) -> None:
     verify_build_files(out_dir, policy, manifest)
 
 
-def _check_round(folder: Path, manifest: dict[str, Any], round_index: int) -> None:
-    from relabel.manifest import check_round
+def _find_round(dataset: Dataset, round_index: int) -> Path:
+    from relabel.rounds import find_round
 
-    check_round(folder, manifest, round_index)
+    folder, _ = find_round(dataset.out_dir, dataset.policy, round_index, dataset.rounds_root, dataset.manifest)
+    return folder
 
 
-def _relabel_check(check: Any, *args: Any) -> None:
+def _relabel_check(check: Any, *args: Any) -> Any:
     """Run a check of relabel's on the build (file identity, round identity) as a DataError."""
     from relabel.errors import RelabelError
 
     try:
-        check(*args)
+        return check(*args)
     except RelabelError as err:
         raise DataError(str(err)) from None
 
@@ -184,13 +183,13 @@ def apply_round(dataset: Dataset, round_index: int) -> None:
     the rewards too where the round carries a ``reward`` column (VICE rounds).
 
     Raises:
-        DataError: the round was made for another build of the folder (it was rebuilt since).
+        DataError: no record of the round, or a round file that differs from what its record says
+            (missing, changed, made for another build or other rows: relabel.rounds.find_round).
     """
     from relabel.rounds import weights_problem
 
     if round_index:
-        folder = round_dir(dataset.out_dir, dataset.policy, round_index, dataset.rounds_root)
-        _relabel_check(_check_round, folder, dataset.manifest, round_index)
+        _relabel_check(_find_round, dataset, round_index)
     for task, rows in zip(dataset.tasks, dataset.rows, strict=True):
         if rows.file_rewards is None:
             rows.file_rewards = rows.rewards

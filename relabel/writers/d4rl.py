@@ -41,7 +41,11 @@ class D4RLWriter(TempH5File):
 
     def __init__(self, path: Path, n_rows: int, obs_dim: int, act_dim: int, attrs: dict[str, str]):
         super().__init__(path, attrs)
-        self._rows = ColumnSets(self._file, KEYS, n_rows, obs_dim, act_dim)
+        try:
+            self._rows = ColumnSets(self._file, KEYS, n_rows, obs_dim, act_dim, path)
+        except BaseException:
+            self._drop()
+            raise
 
     def write(self, batch: pa.RecordBatch) -> None:
         self._rows.write(batch)

@@ -25,6 +25,7 @@ import pyarrow as pa
 from relabel.errors import MissingDependencyError
 from relabel.table import to_matrix
 from relabel.writers import discard, publish, temp_name
+from relabel.writers.h5 import flushed_datasets, h5_errors
 
 
 def minari_id(spec_name: str, policy: str, task: str) -> str:
@@ -68,7 +69,7 @@ class MinariWriter:
         old = os.environ.get("MINARI_DATASETS_PATH")
         os.environ["MINARI_DATASETS_PATH"] = str(tmp_root)
         try:
-            with warnings.catch_warnings():
+            with warnings.catch_warnings(), h5_errors(self.root / self.dataset_id), flushed_datasets():
                 # Minari asks for author and permalink metadata that a relabelled export lacks.
                 warnings.simplefilter("ignore", UserWarning)
                 minari.create_dataset_from_buffers(

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from relabel.errors import OutputError
 from relabel.writers import discard, publish, temp_name
 
 
@@ -23,15 +26,29 @@ class ParquetWriter:
                                         use_dictionary=_dictionary_columns(schema))
 
     def write(self, batch: pa.RecordBatch) -> None:
-        self._writer.write_batch(batch)
+        with parquet_errors(self.path):
+            self._writer.write_batch(batch)
 
     def close(self) -> None:
-        self._writer.close()
+        with parquet_errors(self.path):
+            self._writer.close()
         publish(self.tmp, self.path)
 
     def abort(self) -> None:
-        self._writer.close()
+        with contextlib.suppress(OSError, pa.ArrowException):  # a full disk fails the close too
+            self._writer.close()
         discard(self.tmp)
+
+
+@contextlib.contextmanager
+def parquet_errors(path: Path) -> Iterator[None]:
+    """A failed write (a full disk) as one OutputError naming the file; pyarrow's own names none."""
+    try:
+        yield
+    except (OSError, pa.ArrowException) as exc:
+        from relabel.writers.h5 import write_failure
+
+        raise OutputError(f"{path}: cannot write ({write_failure(exc)}); nothing was published") from None
 
 
 def _dictionary_columns(schema: pa.Schema) -> list[str]:
@@ -44,7 +61,8 @@ def write_parquet(path: Path, table: pa.Table) -> None:
     tmp = temp_name(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     try:
-        pq.write_table(table, tmp, compression="zstd")
+        with parquet_errors(path):
+            pq.write_table(table, tmp, compression="zstd")
     except BaseException:
         discard(tmp)
         raise

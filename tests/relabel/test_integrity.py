@@ -14,7 +14,7 @@ import torch
 from relabel import api
 from relabel.errors import OutputError, SourceError
 from relabel.manifest import build_lock, verify_build_files
-from relabel.rounds import read_round_weights
+from relabel.rounds import commit_round, read_round_weights
 from tests.relabel.cli_checks import assert_one_line_error, flat_arrays, flat_spec, run, write_h5
 
 
@@ -134,6 +134,7 @@ def test_rounds_of_another_build_are_refused(tmp_path, flat_build):
     api.rescore(flat_build, "cuds", tmp_path / "critic", rounds_dir=run_rounds)
     old_round = tmp_path / "old-round"
     shutil.copytree(flat_build / "cuds" / "rounds" / "1", old_round)
+    old_records = api.read_rounds(flat_build, "cuds")
     assert load_dataset(flat_build, "cuds").round == 1
     # Rebuild the same folder with another split: rows come in another order.
     api.build_file(flat_spec(tmp_path, tmp_path / "src.hdf5",
@@ -141,13 +142,19 @@ def test_rounds_of_another_build_are_refused(tmp_path, flat_build):
     assert not (flat_build / "cuds" / "rounds").exists()
     assert load_dataset(flat_build, "cuds").round == 0
     shutil.copytree(old_round, flat_build / "cuds" / "rounds" / "1")
-    with pytest.raises(DataError, match="round 1 was not made for this build"):
+    assert load_dataset(flat_build, "cuds").round == 0  # a folder without a record is no round
+    with pytest.raises(OutputError, match="no weights round 1"):
+        read_round_weights(flat_build, "cuds", "a", 1)
+    manifest = json.loads((flat_build / "manifest.json").read_text())
+    manifest["policies"]["cuds"]["rounds"] = old_records  # and its record copied in too
+    (flat_build / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(DataError, match="round 1 was made for another build"):
         load_dataset(flat_build, "cuds")
-    with pytest.raises(OutputError, match="round 1 was not made for this build"):
+    with pytest.raises(OutputError, match="round 1 was made for another build"):
         read_round_weights(flat_build, "cuds", "a", 1)
     with pytest.raises(OutputError, match="made for another build"):
         api.read_rounds(flat_build, "cuds", run_rounds)
-    with pytest.raises(DataError, match="not made for this build"):
+    with pytest.raises(DataError, match="made for another build"):
         load_dataset(flat_build, "cuds", rounds_root=run_rounds)
 
 
@@ -192,5 +199,10 @@ def test_round_weights_outside_zero_one_are_refused(flat_build, tmp_path, value)
     weights = table.column("weight").to_numpy().copy()
     weights[3] = value
     pq.write_table(table.set_column(table.schema.get_field_index("weight"), "weight", pa.array(weights)), path)
+    with pytest.raises(OutputError, match="a.parquet: .*the file was changed|sha256 mismatch"):
+        read_round_weights(flat_build, "cuds", "a", 1)
+    # Recorded as written (a writer that got the weights wrong): the values are checked too.
+    manifest = api.read_manifest(flat_build)
+    commit_round(flat_build, manifest, "cuds", api.read_rounds(flat_build, "cuds")[0])
     with pytest.raises(OutputError, match=r"weight: 1 values outside \[0, 1\] or not finite .* at row 3"):
         read_round_weights(flat_build, "cuds", "a", 1)

@@ -120,28 +120,47 @@ def write_fake_out(root: Path, sizes: tuple[int, ...] = (60, 40, 30), seed: int 
         "act_dim": ACT_DIM,
         "tasks": tasks,
         "reward_min": 0.0,
+        "build_id": f"fake-{seed}",
         "policies": policies,
     }
+    (root / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    return record_identity(root)
+
+
+def record_identity(root: Path) -> Path:
+    """Record every task file's identity in the manifest, as a build does (after a test's edit)."""
+    from relabel.manifest import file_identity, policy_files
+
+    manifest = json.loads((root / "manifest.json").read_text())
+    rels = [rel for policy in manifest["policies"] for rel in policy_files(manifest, policy)]
+    manifest["file_identity"] = {rel: file_identity(root / rel) for rel in rels}
     (root / "manifest.json").write_text(json.dumps(manifest, indent=1))
     return root
 
 
 def write_round(root: Path, policy: str, round_index: int, seed: int = 0,
-                rounds_root: Path | None = None) -> list[np.ndarray]:
-    """Random weights for every task of ``policy`` as round ``round_index``; returns them.
+                rounds_root: Path | None = None, rows: int | None = None) -> list[np.ndarray]:
+    """Random weights for every task of ``policy`` as round ``round_index``, recorded as a rescore
+    records it (``rows``: another row count than the task files'); returns them.
 
     Rounds go to ``root/<policy>/rounds`` or, as a rescoring run writes them, ``rounds_root``.
     """
-    manifest = json.loads((root / "manifest.json").read_text())
+    from relabel.manifest import ROUND_FILE, read_manifest, round_identity
+    from relabel.rounds import commit_round
+
+    manifest = read_manifest(root)
     rng = np.random.default_rng(seed)
     folder = (rounds_root or root / policy / "rounds") / str(round_index)
     folder.mkdir(parents=True, exist_ok=True)
     out = []
     for task in manifest["tasks"]:
-        n = pq.read_metadata(root / policy / f"{task}.parquet").num_rows
+        n = pq.read_metadata(root / policy / f"{task}.parquet").num_rows if rows is None else rows
         weights = rng.random(n).astype(np.float32)
         pq.write_table(pa.table({"weight": weights}), folder / f"{task}.parquet")
         out.append(weights)
+    (folder / ROUND_FILE).write_text(json.dumps(round_identity(manifest, policy, round_index)))
+    commit_round(root, manifest, policy, {"round": round_index, "build_id": manifest["build_id"], "tasks": {}},
+                 rounds_root)
     return out
 
 

@@ -7,6 +7,7 @@ import json
 import yaml
 from typer.testing import CliRunner
 
+from tests.train.conftest import record_identity
 from train.cli import app
 
 runner = CliRunner()
@@ -62,6 +63,9 @@ def test_task_file_with_nan_is_refused_before_training(fake_out):
     rewards[4] = np.nan
     table = table.set_column(table.schema.get_field_index("reward"), "reward", pa.array(rewards))
     pq.write_table(table, path)
+    with pytest.raises(DataError, match="bottom.parquet: .* the file was changed"):
+        load_dataset(fake_out, "uds")
+    record_identity(fake_out)  # as written by a build that got NaN into the file
     with pytest.raises(DataError, match="bottom.parquet: rewards: 1 rows hold NaN or inf, the first is row 4"):
         load_dataset(fake_out, "uds")
 

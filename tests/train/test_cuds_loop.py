@@ -10,7 +10,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from relabel import api
-from relabel.rounds import read_rounds
+from relabel.rounds import commit_round, read_rounds
 from tests.relabel.conftest import point_spec, write_point_minari
 from train.config import make_config
 from train.loop import fit, read_metrics, relabel_rescore_hook
@@ -83,8 +83,11 @@ def test_a_damaged_round_file_is_refused_not_trained_on(tmp_path, monkeypatch, v
     weights = table.column("weight").to_numpy().copy()
     weights[len(weights) // 2] = value
     pq.write_table(table.set_column(table.schema.get_field_index("weight"), "weight", pa.array(weights)), path)
-    with pytest.raises(DataError, match=match):
+    with pytest.raises(DataError, match="the file was changed|sha256 mismatch"):  # not what its record says
+        load_dataset(out, "cuds", round=1, rounds_root=run / "rounds")
+    commit_round(out, api.read_manifest(out), "cuds", read_rounds(out, "cuds", run / "rounds")[0], run / "rounds")
+    with pytest.raises(DataError, match=match):  # recorded so by a faulty writer: the values are checked too
         load_dataset(out, "cuds", round=1, rounds_root=run / "rounds")
     path.write_bytes(path.read_bytes()[:100])  # truncated
-    with pytest.raises(DataError, match="not a readable parquet file|cannot read"):
+    with pytest.raises(DataError, match="the file was changed"):
         load_dataset(out, "cuds", round=1, rounds_root=run / "rounds")

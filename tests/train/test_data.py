@@ -115,7 +115,7 @@ def test_rounds_latest_and_explicit(fake_out, make_round):
     assert latest_round(fake_out, "uds", read_manifest(fake_out)["tasks"]) == 0
     w1 = make_round(fake_out, "uds", 1, seed=1)
     w2 = make_round(fake_out, "uds", 2, seed=2)
-    (fake_out / "uds" / "rounds" / "3").mkdir()  # incomplete round: ignored
+    (fake_out / "uds" / "rounds" / "3").mkdir()  # a folder without a record: ignored
     ds = load_dataset(fake_out, "uds")
     assert ds.round == 2
     for rows, weights in zip(ds.rows, w2, strict=True):
@@ -153,14 +153,9 @@ def test_missing_manifest_policy_and_files(fake_out, tmp_path):
         load_dataset(fake_out, "none")
 
 
-def test_round_with_wrong_length_is_refused(fake_out):
-    import pyarrow as pa
-
-    folder = fake_out / "uds" / "rounds" / "1"
-    folder.mkdir(parents=True)
-    for task in read_manifest(fake_out)["tasks"]:
-        pq.write_table(pa.table({"weight": np.ones(3, np.float32)}), folder / f"{task}.parquet")
-    with pytest.raises(DataError, match="3 weights for"):
+def test_round_with_wrong_length_is_refused(fake_out, make_round):
+    make_round(fake_out, "uds", 1, rows=3)
+    with pytest.raises(DataError, match="round 1 has 3 rows, uds/far-corner.parquet has 130"):
         load_dataset(fake_out, "uds")
 
 

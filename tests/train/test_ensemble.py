@@ -15,7 +15,7 @@ import torch
 
 import train
 import train.loop as ensemble
-from tests.train.conftest import TINY_TRAINER, tiny_config
+from tests.train.conftest import TINY_TRAINER, record_identity, tiny_config
 from train.checkpoint import load_checkpoint
 from train.config import ConfigError, TrainError, load_config
 from train.loop import Job, evaluate_run, fit, fit_many, read_metrics
@@ -58,6 +58,7 @@ def add_policy(root: Path, name: str, kind: str, like: str = "uds") -> None:
     entry["files"]["parquet"] = {t: f"{name}/{t}.parquet" for t in manifest["tasks"]}
     manifest["policies"][name] = entry
     (root / "manifest.json").write_text(json.dumps(manifest))
+    record_identity(root)
 
 
 def assert_same_rows(got: list[dict], want: list[dict], rel: float = 1e-5) -> None:

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from relabel.registry import REGISTRY
-from tests.train.conftest import TINY_TRAINER, write_fake_out
+from tests.train.conftest import TINY_TRAINER, record_identity, write_fake_out
 from train import rce
 from train.agent import Agent
 from train.compare import _fit_chunk
@@ -101,7 +101,7 @@ def _with_rce(out):
     entry = json.loads(json.dumps(manifest["policies"]["uds"]).replace("uds/", "rce/").replace("uds.hdf5", "rce.hdf5"))
     manifest["policies"]["rce"] = {**entry, "kind": "rce", "facts": REGISTRY["rce"].facts()}
     (out / "manifest.json").write_text(json.dumps(manifest))
-    return out
+    return record_identity(out)
 
 
 def test_policy_rce_trains_the_rce_objective_on_the_uds_rows(tmp_path):

@@ -26,11 +26,13 @@ def check_params(
     nonnegative_ints: Iterable[str] = (),
     nonnegative_floats: Iterable[str] = (),
     defaults: Mapping[str, Any] | None = None,
+    maximums: Mapping[str, float] | None = None,
 ) -> dict[str, Any]:
     """Return ``params`` with defaults filled in, every value checked and normalised.
 
     Every name in ``choices``, ``positive_ints``, ``nonnegative_ints`` and ``nonnegative_floats``
     is a known parameter; those without a default are required. Unknown names are an error.
+    ``maximums`` bounds floats whose sane range the generator knows (action noise).
     """
     if not isinstance(params, Mapping):
         raise ValueError(f"{generator}: parameters must be a mapping, got {type(params).__name__}")
@@ -66,6 +68,9 @@ def check_params(
         number = float(raw) if isinstance(raw, numbers.Real) and not isinstance(raw, bool) else -1
         if not (math.isfinite(number) and number >= 0):
             raise ValueError(f"{generator}: {name} must be a finite number >= 0, got {raw!r}")
+        top = (maximums or {}).get(name)
+        if top is not None and number > top:
+            raise ValueError(f"{generator}: {name} {raw!r} is over the limit of {top:g}")
         out[name] = number
     return dict(sorted(out.items()))
 

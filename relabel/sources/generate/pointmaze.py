@@ -38,6 +38,8 @@ GOAL_RADIUS = 0.45
 #: The velocity bound PointEnv applies before every step.
 VELOCITY_LIMIT = 5.0
 DEFAULTS: dict[str, Any] = {"noise": 0.5, "episode_steps": 1000}
+#: Action noise std beyond which every action is clipped to a corner of [-1, 1]^2 anyway.
+MAX_NOISE = 10.0
 
 
 def make_pointmaze_env(maze: str, episode_steps: int = 1000):
@@ -184,5 +186,5 @@ def dataset_id(params: dict[str, Any]) -> str:
 normalize_params = param_checker("pointmaze", choices={"maze": tuple(ENV_IDS)},
                                  positive_ints=("transitions", "episode_steps"),
                                  nonnegative_ints=("seed",), nonnegative_floats=("noise",),
-                                 defaults=DEFAULTS)
+                                 defaults=DEFAULTS, maximums={"noise": MAX_NOISE})
 

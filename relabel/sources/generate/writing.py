@@ -82,10 +82,12 @@ def write_minari_dataset(
     import minari
     from minari.storage.datasets_root_dir import get_dataset_path
 
+    from relabel.writers.h5 import flushed_datasets, h5_errors
+
     if root is None:
         root = Path(get_dataset_path())
 
-    with minari_root(root), warnings.catch_warnings():
+    with minari_root(root), warnings.catch_warnings(), h5_errors(root / dataset_id), flushed_datasets():
         # Minari warns about every metadata field left empty (author e-mail, permalink...).
         warnings.simplefilter("ignore", UserWarning)
         minari.create_dataset_from_buffers(
