@@ -17,8 +17,15 @@ figures to read. ``--layout views`` adds the views layout's build (same spec, la
 ``--layout stream`` builds views in memory and streamed (``output.stream``: one transitions shard
 of 262144 rows at a time) and prints the streamed build's peak RSS as a ratio of the in-memory one.
 
+``--spec SPEC`` measures a shipped spec instead (its source, tasks, reward and split; sharing set
+to none + uds, Parquet, copies): one untimed build first warms the caches (the generated dataset,
+the columnar cache of its read), then, alternated ``--repeat`` times, ``relabel build`` as a fresh
+process against the floor of ``pyarrow.parquet.write_table`` of every output table read back,
+with the writer's compression, dictionary and row-group settings; the ratio is the figure.
+
     python benchmarks/bench_build.py --rows 1000000 --source minari
     python benchmarks/bench_build.py --rows 1000000 --source hdf5 --layout stream
+    python benchmarks/bench_build.py --spec specs/pointmaze_medium.yaml --repeat 3
 """
 
 from __future__ import annotations
@@ -128,8 +135,31 @@ def run_floor(spec_path: Path, out: Path) -> float:
     return time.perf_counter() - t0
 
 
+def rewrite_outputs(out: Path, floor: Path) -> float:
+    """Seconds ``pq.write_table`` takes to write every Parquet table of ``out`` again (read back
+    first, not timed) with the build writer's compression, dictionary and row-group settings."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from relabel.api import BATCH_ROWS
+
+    wall = 0.0
+    for path in sorted(out.glob("*/*.parquet")):
+        table = pq.read_table(path)
+        scalars = [f.name for f in table.schema if not pa.types.is_fixed_size_list(f.type)]
+        target = floor / path.relative_to(out)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        t0 = time.perf_counter()
+        pq.write_table(table, target, compression="zstd", use_dictionary=scalars, row_group_size=BATCH_ROWS)
+        wall += time.perf_counter() - t0
+    return wall
+
+
 def child(which: str, spec_path: str, out: str) -> None:
-    if which == "floor":
+    if which == "rewrite":  # spec_path: the build's output folder, out: where to write again
+        wall = rewrite_outputs(Path(spec_path), Path(out))
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    elif which == "floor":
         wall = run_floor(Path(spec_path), Path(out))
         peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     elif which == "api":
@@ -161,10 +191,14 @@ def main() -> None:
     ap.add_argument("--source", choices=["hdf5", "minari"], default="hdf5")
     ap.add_argument("--layout", choices=["copies", "views", "both", "stream"], default="copies")
     ap.add_argument("--repeat", type=int, default=1, help="alternate the sides this often; report the best")
+    ap.add_argument("--spec", type=Path, help="measure this spec (none + uds, Parquet) on a warm cache")
     ap.add_argument("--child", nargs=3)
     args = ap.parse_args()
     if args.child:
         child(*args.child)
+        return
+    if args.spec:
+        bench_spec(args.spec, args.repeat)
         return
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
@@ -185,6 +219,33 @@ def main() -> None:
                 runs.setdefault(f"cli {layout}", []).append(measure("cli", specs[layout], tmp / f"out-{layout}"))
                 runs.setdefault(f"api {layout}", []).append(measure("api", specs[layout], tmp / f"out-{layout}"))
         report(args, runs, {k: folder_bytes(tmp / f"out-{k}") for k in layouts}, folder_bytes(tmp / "floor"))
+
+
+def bench_spec(spec_path: Path, repeat: int) -> None:
+    """The CLI build of ``spec_path`` (none + uds, Parquet) on a warm cache against the floor."""
+    spec = yaml.safe_load(spec_path.read_text())
+    load = os.getloadavg()
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        spec["sharing"] = [{"kind": "none"}, {"kind": "uds"}]
+        spec["output"] = {"dir": str(tmp / "out"), "formats": ["parquet"]}
+        (tmp / "spec.yaml").write_text(yaml.safe_dump(spec))
+        warm = measure("cli", tmp / "spec.yaml", tmp / "out")  # generates / caches what a first build reads
+        runs: dict[str, list[dict]] = {"cli": [], "floor": []}
+        for _ in range(repeat):  # alternated, so both sides see the same machine load
+            runs["cli"].append(measure("cli", tmp / "spec.yaml", tmp / "out"))
+            runs["floor"].append(measure("rewrite", tmp / "out", tmp / "floor"))
+        rows = json.loads((tmp / "out" / "manifest.json").read_text())["source_rows"]
+        size = folder_bytes(tmp / "out" / "none") + folder_bytes(tmp / "out" / "uds")
+    cli, floor = (min(r["wall_s"] for r in runs[k]) for k in ("cli", "floor"))
+    print(f"spec={spec_path} source_rows={rows} policies=none,uds format=parquet(zstd) repeat={repeat} (best of); "
+          f"load average {load[0]:.1f} before, {os.getloadavg()[0]:.1f} after, {os.cpu_count()} CPUs")
+    print(f"first build (warms the caches)          {warm['wall_s']:8.2f} s")
+    print(f"floor (write_table of the outputs)      {floor:8.2f} s   {size / 2**20:8.1f} MiB on disk")
+    print(f"relabel build (CLI, warm cache)         {cli:8.2f} s   ratio {cli / floor:.2f}x   "
+          f"peak RSS {min(r['peak_rss'] for r in runs['cli']) / 2**20:7.0f} MiB")
+    ratios = [c["wall_s"] / f["wall_s"] for c, f in zip(runs["cli"], runs["floor"], strict=True)]
+    print("per repeat: " + ", ".join(f"{r:.2f}x" for r in ratios))
 
 
 def report(args: argparse.Namespace, runs: dict[str, list[dict]], sizes: dict[str, int], floor_bytes: int) -> None:

@@ -36,7 +36,7 @@ from relabel.sources import load_sources, ungenerated_sources
 from relabel.sources.base import SourceData
 from relabel.spec import Spec, load_spec
 from relabel.stream import SourceFacts, Stream, open_stream, write_oracle, write_stream
-from relabel.table import FORMAT_VERSION, effective_schema, segment_ends, vectors
+from relabel.table import FORMAT_VERSION, arrow_array, effective_schema, segment_ends, vectors
 from relabel.writers import remove_stale_temps
 from relabel.writers.hdf5 import HDF5PolicyFile
 from relabel.writers.minari import MinariWriter, minari_id
@@ -84,15 +84,15 @@ def effective_batches(prep: Prepared, plan: TaskPlan, batch_rows: int = BATCH_RO
                 vectors(cols.obs[rows]),
                 vectors(cols.actions[rows]),
                 vectors(cols.next_obs[rows]),
-                pa.array(plan.rewards[sl]),
-                pa.array(terminal),
-                pa.array(timeout),
-                pa.array(plan.weights[sl]),
-                pa.array(plan.shared[sl]),
-                pa.array(plan.source_tasks[sl]),
-                pa.array(cols.episodes[rows]),
-                pa.array(cols.steps[rows]),
-                pa.array(rows),
+                arrow_array(plan.rewards[sl]),
+                arrow_array(terminal),
+                arrow_array(timeout),
+                arrow_array(plan.weights[sl]),
+                arrow_array(plan.shared[sl]),
+                arrow_array(plan.source_tasks[sl]),
+                arrow_array(cols.episodes[rows]),
+                arrow_array(cols.steps[rows]),
+                arrow_array(rows),
             ],
             schema=schema,
         )

@@ -23,7 +23,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import scipy.special
 
 from relabel.errors import OutputError
 
@@ -64,6 +63,8 @@ class Classifier:
 
     def predict(self, x: np.ndarray) -> np.ndarray:
         """(n,) float32 probability of success of each row of ``x``."""
+        import scipy.special  # here, not at the top: every build imports this module, few predict
+
         return scipy.special.expit(self.logits(x).astype(np.float64)).astype(np.float32)  # no overflow
 
     def save(self, stem: Path) -> tuple[Path, Path]:

@@ -35,9 +35,22 @@ class Labels:
 
 
 def goal_oracle(positions: np.ndarray, goals: np.ndarray, radius: float) -> np.ndarray:
-    """(n, n_tasks) float32: 1 where the position is within ``radius`` of each task's goal."""
-    dist = np.linalg.norm(positions[:, None, :] - goals[None, :, :], axis=-1)
-    return (dist <= radius).astype(np.float32)
+    """(n, n_tasks) float32: 1 where the position is within ``radius`` of each task's goal.
+
+    One task at a time on whole columns: the same float32 arithmetic as ``np.linalg.norm`` of
+    the (n, n_tasks, 2) differences (so the same labels), without that array's temporaries.
+    """
+    xs, ys = (np.ascontiguousarray(positions[:, k], dtype=np.float32) for k in (0, 1))  # (n,) each
+    out = np.empty((len(xs), len(goals)), dtype=np.float32)
+    dx, dy = np.empty_like(xs), np.empty_like(ys)
+    for i, (gx, gy) in enumerate(np.asarray(goals, dtype=np.float32)):
+        np.subtract(xs, gx, out=dx)
+        np.subtract(ys, gy, out=dy)
+        np.multiply(dx, dx, out=dx)
+        np.multiply(dy, dy, out=dy)
+        np.add(dx, dy, out=dx)
+        out[:, i] = np.sqrt(dx, out=dx) <= radius
+    return out
 
 
 def label_rewards(spec: Spec, data: SourceData, tasks: np.ndarray) -> Labels:

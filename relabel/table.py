@@ -64,7 +64,21 @@ def effective_schema(obs_dim: int, act_dim: int) -> pa.Schema:
 def vectors(values: np.ndarray) -> pa.FixedSizeListArray:
     """(n, d) float array -> fixed_size_list<float32>[d] without a per-row copy."""
     flat = np.ascontiguousarray(values, dtype=np.float32).reshape(-1)
-    return pa.FixedSizeListArray.from_arrays(pa.array(flat), values.shape[1])
+    return pa.FixedSizeListArray.from_arrays(arrow_array(flat), values.shape[1])
+
+
+def arrow_array(values: np.ndarray) -> pa.Array:
+    """(n,) numeric or bool array -> the Arrow array ``pa.array(values)`` makes, with no nulls.
+
+    Numbers are wrapped without a copy, bools packed into Arrow's bitmap. ``pa.array`` asks
+    pandas whether a numpy array is categorical, which imports pandas (0.5-1 s of a fresh
+    build's start) although nothing here uses it.
+    """
+    values = np.ascontiguousarray(values)
+    if values.dtype == np.bool_:
+        bits = np.packbits(values, bitorder="little")
+        return pa.Array.from_buffers(pa.bool_(), len(values), [None, pa.py_buffer(bits)])
+    return pa.Array.from_buffers(pa.from_numpy_dtype(values.dtype), len(values), [None, pa.py_buffer(values)])
 
 
 def to_matrix(column: pa.ChunkedArray | pa.Array) -> np.ndarray:

@@ -76,18 +76,28 @@ def read_source(
 ) -> SourceData:
     """Read one source into columns, with achieved positions where the reward needs them."""
     from relabel.sources.hdf5 import read_hdf5
-    from relabel.sources.minari import read_minari
 
     key = _position_key(spec)
     if isinstance(source, HDF5Source):
         check_hdf5_position(source, key)
         data = read_hdf5(source.path)
     elif isinstance(source, MinariSource):
-        data = read_minari(source.dataset_id, source.path, spec.observation, key, download)
+        data = _read_minari(source.dataset_id, source.path, spec.observation, key, download)
     else:
         path = generated_path(source, progress, spec_path)
-        data = read_minari(None, str(path), spec.observation, key)
+        data = _read_minari(None, str(path), spec.observation, key, cache_root=source.cache)
     return finish_source(data, spec)
+
+
+def _read_minari(dataset_id: str | None, path: str | None, keys: list[str] | None, position_key: str | None,
+                 download: bool = False, cache_root: str | None = None) -> SourceData:
+    """A Minari source through the columnar cache (:mod:`relabel.sources.columnar`)."""
+    from relabel.sources.columnar import minari_data_folder, read_cached
+    from relabel.sources.minari import read_minari
+
+    return read_cached(minari_data_folder(dataset_id, path), keys, position_key, path or dataset_id or "minari",
+                       lambda: read_minari(dataset_id, path, keys, position_key, download),
+                       Path(cache_root) if cache_root else None)
 
 
 def finish_source(data: SourceData, spec: Spec, first_row: int = 0) -> SourceData:

@@ -126,6 +126,12 @@ def _finite_columns(data: SourceData) -> list[tuple[str, np.ndarray]]:
 
 def _bad_rows(values: np.ndarray) -> np.ndarray:
     """(n,) bool: rows holding a NaN or an infinity."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        total = np.sum(values, dtype=np.float64)
+    if np.isfinite(total):
+        # A NaN or inf makes the sum NaN or inf, so a finite sum clears every row in one pass (a
+        # sum that overflows, never for float32 values, falls through to the row check).
+        return np.zeros(len(values), dtype=bool)
     bad = ~np.isfinite(values)
     return bad.reshape(len(values), -1).any(axis=1)
 
