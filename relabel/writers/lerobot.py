@@ -43,7 +43,7 @@ The whole folder is written under a temp name and renamed when complete.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -62,6 +62,7 @@ SCORES_FILE = "relabel_scores.parquet"
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 EPISODES_PER_GROUP = 1000
+ROW_GROUP = 65536  # frames per data row group, at least
 
 
 def lerobot_name(spec_name: str, policy: str) -> str:
@@ -122,7 +123,7 @@ class _Stats:
         std = np.sqrt(np.maximum(self.sums["square"] / self.count - mean**2, 0.0))
         out = {"min": self.low, "max": self.high, "mean": mean, "std": std, "count": np.array([self.count])}
         out.update({k: v / self.count for k, v in self.sums.items() if k.startswith("q")})
-        return {k: np.asarray(v).tolist() for k, v in out.items()}
+        return {k: np.asarray(v).tolist() for k, v in out.items()}  # JSON-ready; sliced per feature after
 
 
 def episode_stats(values: np.ndarray) -> dict[str, np.ndarray]:
@@ -144,6 +145,8 @@ class _Files:
     at: int = 0  # file number across chunks
     bytes: int = 0
     writer: pq.ParquetWriter | None = None
+    pending: list[pa.Table] = field(default_factory=list)  # tables of the next row group
+    pending_rows: int = 0
 
     @property
     def where(self) -> tuple[int, int]:
@@ -151,20 +154,38 @@ class _Files:
 
     def roll(self) -> None:
         """Before the next write: close the current file when it is past the size limit."""
-        if self.writer is not None and self.bytes >= self.limit_bytes:
-            self.writer.close()
-            self.writer, self.bytes, self.at = None, 0, self.at + 1
+        if self.bytes >= self.limit_bytes:
+            self.close()
+            self.bytes, self.at = 0, self.at + 1
 
     def write(self, table: pa.Table) -> None:
+        """Add rows to the current file; they go out in row groups of ``ROW_GROUP`` rows or more
+        (an episode per row group would be thousands of tiny groups)."""
+        self.pending.append(table)
+        self.pending_rows += table.num_rows
+        self.bytes += table.nbytes
+        if self.pending_rows >= ROW_GROUP:
+            self._flush()
+
+    def _flush(self) -> None:
+        if not self.pending:
+            return
         if self.writer is None:
             chunk, file = self.where
             path = self.root / self.pattern.format(chunk_index=chunk, file_index=file)
             path.parent.mkdir(parents=True, exist_ok=True)
             self.writer = pq.ParquetWriter(path, self.schema, compression="zstd")
-        self.writer.write_table(table)
-        self.bytes += table.nbytes
+        self.writer.write_table(pa.concat_tables(self.pending))
+        self.pending, self.pending_rows = [], 0
 
     def close(self) -> None:
+        self._flush()
+        if self.writer is not None:
+            self.writer.close()
+            self.writer = None
+
+    def abort(self) -> None:
+        self.pending, self.pending_rows = [], 0
         if self.writer is not None:
             self.writer.close()
             self.writer = None
@@ -186,7 +207,9 @@ class LeRobotWriter:
         self._data = _Files(self.tmp, DATA_PATH, schema)
         self._episodes = _Files(self.tmp, EPISODES_PATH, self._episode_schema())
         self._pending: list[dict[str, Any]] = []
-        self._stats = {f.name: _Stats() for f in self.features}
+        self._stats = _Stats()  # over all features' columns side by side (``_slices``)
+        widths = np.cumsum([0] + [f.dim or 1 for f in self.features])
+        self._slices = [slice(int(a), int(b)) for a, b in zip(widths[:-1], widths[1:], strict=True)]
         self.frames = 0
         self.episodes = 0
         self.task_episodes: dict[str, list[int]] = {}  # task -> [first episode, end]
@@ -220,10 +243,13 @@ class LeRobotWriter:
             "episode_index": k, "tasks": [self.tasks[task_index]], "length": n,
             "data/chunk_index": chunk, "data/file_index": file,
             "dataset_from_index": start, "dataset_to_index": start + n}
-        for f in self.features:
-            s = episode_stats(_values(frames.column(f.name), f))
-            self._stats[f.name].add(s)
-            record.update({f"stats/{f.name}/{key}": value.tolist() for key, value in s.items()})
+        # One pass over every feature's columns side by side, then each feature's slice.
+        values = np.concatenate([_values(frames.column(f.name), f) for f in self.features], axis=1)
+        stats = episode_stats(values)
+        self._stats.add(stats)
+        for f, part in zip(self.features, self._slices, strict=True):
+            for key, value in stats.items():
+                record[f"stats/{f.name}/{key}"] = (value if key == "count" else value[part]).tolist()
         self._pending.append(record)
         if len(self._pending) >= EPISODES_PER_GROUP:
             self._flush_episodes()
@@ -263,7 +289,11 @@ class LeRobotWriter:
             "features": {f.name: _describe(f) for f in self.features},
         }
         (meta / "info.json").write_text(json.dumps(info, indent=2))
-        stats = {name: s.result() for name, s in self._stats.items() if s.count}
+        stats: dict[str, Any] = {}
+        if self._stats.count:
+            every = self._stats.result()
+            stats = {f.name: {k: v if k == "count" else v[part] for k, v in every.items()}
+                     for f, part in zip(self.features, self._slices, strict=True)}
         (meta / "stats.json").write_text(json.dumps(stats, indent=2))
         pq.write_table(tasks_table(self.tasks), meta / "tasks.parquet")
         relabel = {**self.info, "tasks": {t: {"episodes": r} for t, r in self.task_episodes.items()}}
@@ -272,7 +302,7 @@ class LeRobotWriter:
 
     def abort(self) -> None:
         for files in (self._data, self._episodes):
-            files.close()
+            files.abort()
         if self._scores is not None:
             self._scores.close()
         discard(self.tmp)
