@@ -39,6 +39,17 @@ def _spec_text(**changes) -> str:
     (_spec_text(source__params__noise=float("nan")).encode(), "source.params: noise: should be a finite number"),
     (_spec_text(source__params__transitions=10**12).encode(), "transitions 1000000000000 is over the limit"),
     (_spec_text(source__params__transitions=10**30).encode(), "is over the limit of"),
+    (b"name: a\nname: b\n", "invalid YAML: line 2: key 'name' given twice"),
+    (_spec_text().replace("name: pointmaze", "name: x\nname: pointmaze", 1).encode(), "key 'name' given twice"),
+    (_spec_text(reward__radius=0.5).replace("radius: 0.5", "radius: 0.5\n  radius: 0.7").encode(),
+     "key 'radius' given twice"),
+    (_spec_text(observation=["observation", "achieved_goal", "observation"]).encode(),
+     "observation: key 'observation' listed twice"),
+    (_spec_text(tasks__0__goal=[1e12, 1.0]).encode(), "tasks[0].goal: (1e+12, 1) is outside the maze: the PointMaze "
+                                                     "medium maze spans x in [-4, 4], y in [-4, 4]"),
+    (_spec_text(tasks__1__goal=[0.0, -1e30]).encode(), "tasks[1].goal: (0, -1e+30) is outside the maze"),
+    (_spec_text(tasks__2__goal=[4.5, 0.0]).encode(), "tasks[2].goal: (4.5, 0) is outside the maze"),
+    (_spec_text(source__params__noise=1.8e19).encode(), "noise 1.8e+19 is over the limit of 10"),
 ])
 def test_bad_spec_files(tmp_path, content, match):
     path = tmp_path / "bad.yaml"
@@ -195,6 +206,94 @@ _META = {"format_version": 1, "obs_dim": 3, "act_dim": 2, "tasks": ["a", "b"]}
 def test_bad_critic_artifacts(flat_build, tmp_path, make, match):
     critic = make(tmp_path / "critic")
     assert_one_line_error(run("rescore", flat_build, "--policy", "cuds", "--critic", critic, "-q"), match)
+
+
+def _tree(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*"))
+            if p.is_file() and p.name != ".relabel.lock"}
+
+
+def _q_files(folder: Path) -> dict[str, Path]:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    folder.mkdir()
+    good = {t: np.zeros(30, np.float32) for t in ("a", "b")}
+    np.savez(folder / "good.npz", **good)
+    np.save(folder / "good.npy", np.zeros((60, 2), np.float32))
+    files = {
+        "truncated npz": ("t.npz", (folder / "good.npz").read_bytes()[:200]),
+        "random bytes npz": ("r.npz", np.random.default_rng(0).bytes(500)),
+        "random bytes npy": ("r.npy", np.random.default_rng(1).bytes(500)),
+        "truncated npy": ("t.npy", (folder / "good.npy").read_bytes()[:300]),
+        "random bytes parquet": ("r.parquet", np.random.default_rng(2).bytes(500)),
+    }
+    paths = {}
+    for case, (name, data) in files.items():
+        (folder / name).write_bytes(data)
+        paths[case] = folder / name
+    np.savez(folder / "o.npz", a=np.array([{"x": 1}] * 30, dtype=object), b=np.zeros(30))
+    np.save(folder / "o.npy", np.array([[None, 1]] * 60, dtype=object), allow_pickle=True)
+    np.save(folder / "s.npy", np.array([["x", "y"]] * 60))
+    paths.update({"object npz": folder / "o.npz", "object npy": folder / "o.npy", "string npy": folder / "s.npy"})
+    for case, column in {"list q": [[1.0]] * 60, "string q": ["1"] * 60}.items():
+        path = folder / f"{case.replace(' ', '-')}.parquet"
+        pq.write_table(pa.table({"task": ["a"] * 30 + ["b"] * 30, "q": column}), path)
+        paths[case] = path
+    return paths
+
+
+_Q_CASES = {
+    "truncated npz": "not a readable .npz file of numbers", "random bytes npz": "no arrays of numbers",
+    "random bytes npy": "no arrays of numbers", "truncated npy": "not a readable .npy file of numbers",
+    "random bytes parquet": "not a Parquet file", "object npz": "no arrays of numbers",
+    "object npy": "no arrays of numbers", "string npy": "the array holds <U1 values, expected numbers",
+    "list q": "column 'q' is list<element: double>, expected numbers", "string q": "column 'q' is string",
+}
+
+
+@pytest.mark.parametrize("case", list(_Q_CASES))
+def test_bad_q_values_files(flat_build, tmp_path, case):
+    path = _q_files(tmp_path / "q")[case]
+    before = _tree(flat_build)
+    line = assert_one_line_error(run("rescore", flat_build, "--policy", "cuds", "--q-values", path, "-q"),
+                                 _Q_CASES[case])
+    assert line.startswith(f"error: {path}: ")
+    assert _tree(flat_build) == before  # no round written
+
+
+@pytest.mark.parametrize(("args", "match"), [
+    (["--format", "parquet", "--weights", "resample", "--seed", "-1"], "--seed -1: expected an integer >= 0"),
+    (["--format", "d4rl", "--weights", "resample", "--seed", "-1"], "--seed -1: expected an integer >= 0"),
+    (["--format", "hdf5", "--weights", "resample", "--copies", "1000000000"],
+     "--copies 1000000000: the export of one task would need about"),
+    (["--format", "parquet", "--weights", "resample", "--copies", str(2**62)], f"--copies {2**62}: the export"),
+    (["--format", "d4rl", "--weights", "resample", "--copies", str(2**62)], "TB of memory"),
+    (["--format", "hdf5", "--copies", "0"], "--copies 0: expected an integer >= 1"),
+])
+def test_bad_export_options_are_refused_up_front(flat_build, tmp_path, args, match):
+    before = _tree(tmp_path)
+    assert_one_line_error(run("export", flat_build, "--dest", tmp_path / "x", *args), match)
+    assert _tree(tmp_path) == before and not list((tmp_path / "x").rglob("*.*"))
+
+
+def test_export_never_overwrites_a_file_the_build_tracks(tmp_path):
+    spec = flat_spec(tmp_path, write_h5(tmp_path / "src.hdf5", **flat_arrays()),
+                     output={"dir": str(tmp_path / "out"), "formats": ["parquet", "hdf5"]})
+    assert run("build", spec, "-q").exit_code == 0
+    out = tmp_path / "out"
+    before = _tree(out)
+    for args in (["--format", "hdf5"], ["--format", "hdf5", "--policy", "uds"], ["--format", "hdf5", "--dest", out],
+                 ["--format", "d4rl", "--dest", out]):
+        result = run("export", out, *args)
+        if args[1] == "d4rl":  # OUT/uds/a.hdf5 ... are not the build's: written beside them
+            assert result.exit_code == 0, result.output
+            continue
+        assert_one_line_error(result, "uds.hdf5: would overwrite the build's own file; pass --dest"
+                              if "uds" in args else "none.hdf5: would overwrite the build's own file")
+    after = _tree(out)
+    assert {k: v for k, v in after.items() if k in before} == before
+    assert run("inspect", out).exit_code == 0
 
 
 def test_output_paths_that_are_files(flat_build, tmp_path):

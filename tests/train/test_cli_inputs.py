@@ -106,3 +106,75 @@ def test_config_base_chains_and_refuses_cycles_and_bad_values(tmp_path):
     (tmp_path / "gone.yaml").write_text("base: missing.yaml\n")
     with pytest.raises(ConfigError, match=r"gone\.yaml: base: .*missing\.yaml is not a file"):
         make_config("cpu", tmp_path / "gone.yaml")
+
+
+def _one_line(result, match: str) -> str:
+    assert result.exit_code == 2, result.output
+    assert "Traceback" not in result.output
+    lines = [ln for ln in result.output.splitlines() if ln.strip()]
+    assert len(lines) == 1 and match in lines[0], result.output
+    return lines[0]
+
+
+def _files(root):
+    return {p: p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def _tiny_config(tmp_path, **changes):
+    from tests.train.conftest import TINY_TRAINER
+
+    path = tmp_path / "tiny.yaml"
+    path.write_text(yaml.safe_dump({**{k: list(v) if isinstance(v, tuple) else v for k, v in TINY_TRAINER.items()},
+                                    "precision": "fp32", **changes}))
+    return path
+
+
+def test_a_run_folder_that_cannot_be_written_is_one_line(fake_out, tmp_path, monkeypatch):
+    import errno
+
+    import train.rundir
+
+    def refuse(path, data):
+        raise PermissionError(errno.EACCES, "Permission denied", str(path))
+
+    monkeypatch.setattr(train.rundir, "write_bytes", refuse)
+    before = _files(fake_out)
+    args = ["fit", str(fake_out), "--policy", "uds", "--steps", "2", "--profile", "cpu", "--quiet",
+            "--config", str(_tiny_config(tmp_path)), "--run-dir", str(tmp_path / "run")]
+    _one_line(runner.invoke(app, args), "run.json: Permission denied")
+    assert _files(fake_out) == before
+
+
+def test_a_full_disk_during_training_is_one_line(fake_out, tmp_path):
+    """A real failure: the child process may write files of at most 4 kB (RLIMIT_FSIZE)."""
+    import resource
+    import signal
+    import subprocess
+    import sys
+
+    def limited():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (4096, resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
+
+    before = _files(fake_out)
+    args = ["fit", str(fake_out), "--policy", "uds", "--steps", "40", "--profile", "cpu", "--quiet",
+            "--config", str(_tiny_config(tmp_path)), "--run-dir", str(tmp_path / "run")]
+    child = subprocess.run([sys.executable, "-c", "from train.cli import main; main()", *args],
+                           preexec_fn=limited, capture_output=True, text=True, timeout=300)
+    assert child.returncode == 2, child.stderr[-2000:]
+    lines = [ln for ln in child.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "File too large" in lines[0], child.stderr[-2000:]
+    assert "Traceback" not in child.stderr and "Aborted" not in child.stderr
+    assert _files(fake_out) == before
+
+
+def test_networks_too_large_for_memory_are_refused_up_front(fake_out, tmp_path):
+    import resource
+
+    config = _tiny_config(tmp_path, actor_hidden=[100000, 100000])
+    args = ["fit", str(fake_out), "--policy", "uds", "--steps", "2", "--profile", "cpu", "--quiet",
+            "--config", str(config), "--run-dir", str(tmp_path / "run")]
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    line = _one_line(runner.invoke(app, args), "actor_hidden [100000, 100000], critic_hidden [16, 16]: the networks")
+    assert "GB of memory (weights, gradients, optimiser state)" in line and "available on cpu" in line
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 500_000  # KiB: nothing allocated
