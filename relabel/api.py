@@ -34,7 +34,7 @@ from relabel.registry import policy_kind
 from relabel.rewards import Labels, label_context, label_rewards, minimum_rewards, require_oracle
 from relabel.sources import load_sources, ungenerated_sources
 from relabel.sources.base import SourceData
-from relabel.spec import Spec, load_spec
+from relabel.spec import GenerateSource, Spec, load_spec
 from relabel.stream import SourceFacts, Stream, open_stream, write_oracle, write_stream
 from relabel.table import FORMAT_VERSION, arrow_array, effective_schema, segment_ends, vectors
 from relabel.writers import remove_stale_temps
@@ -140,12 +140,15 @@ def header(spec: Spec, spec_path: str, facts: SourceFacts) -> dict[str, Any]:
 def source_data(spec: Spec) -> dict[str, Any]:
     """What the build's rows are, for the manifest and ``inspect``: generated on this machine
     by one of relabel's generators (stand-in data, marked so) or read from a dataset."""
-    source = spec.source
-    if source.kind != "generate":
-        return {"generated": False, "note": f"read from a {source.kind} dataset"}
-    note = (f"generated data: relabel's {source.generator} generator made these rows on this machine; "
+    sources = [spec.source] if spec.source is not None else [t.source for t in spec.tasks if t.source is not None]
+    sources += spec.unlabeled or []
+    generators = sorted({s.generator for s in sources if isinstance(s, GenerateSource)})
+    if not generators:
+        kinds = " and ".join(sorted({s.kind for s in sources}))
+        return {"generated": False, "note": f"read from {kinds} data"}
+    note = (f"generated data: relabel's {', '.join(generators)} generator made this build's rows on this machine; "
             "a stand-in, not a published dataset")
-    return {"generated": True, "generator": source.generator, "note": note}
+    return {"generated": True, "generators": generators, "note": note}
 
 
 def build(

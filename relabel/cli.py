@@ -104,7 +104,8 @@ def build(
         bool, typer.Option("--download", help="Allow downloading a missing Minari dataset.")
     ] = False,
     engine: Annotated[str, typer.Option(
-        metavar=ENGINE_CHOICES, help="local (this process) or ray (each policy, or each task of a policy when the spec writes no HDF5, "
+        metavar=ENGINE_CHOICES,
+        help="local (this process) or ray (each policy, or each task of a policy when the spec writes no HDF5, "
              "and each transitions shard, a Ray task; the relabel[ray] extra; the same files). On a cluster "
              "the workers write the driver's paths: a shared filesystem is needed.")] = "local",
     ray_address: Annotated[str | None, typer.Option(

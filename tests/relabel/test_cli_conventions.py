@@ -102,9 +102,9 @@ def test_build_and_inspect_say_when_the_data_is_generated(tmp_path, point_source
     spec = point_spec(tmp_path, point_source, output={"dir": str(tmp_path / "out"), "formats": ["parquet"]},
                       sharing=[{"kind": "uds"}])
     manifest = api.build_file(spec)
-    assert manifest["source_data"] == {"generated": False, "note": "read from a minari dataset"}
+    assert manifest["source_data"] == {"generated": False, "note": "read from minari data"}
     result = runner.invoke(relabel_cli.app, ["inspect", str(tmp_path / "out")])
-    assert "data: read from a minari dataset" in result.output
+    assert "data: read from minari data" in result.output
     generated = point_spec(tmp_path, {"kind": "generate", "generator": "antmaze-shaped",
                                       "params": {"maze": "medium", "transitions": 2000, "seed": 0}},
                            sharing=[{"kind": "uds"}], reward={"kind": "goal_reached", "radius": 0.5,
