@@ -120,8 +120,14 @@ def _check_integrity_fields(manifest: dict[str, Any], path: Path) -> None:
     if not isinstance(manifest.get("build_id"), str) or not manifest["build_id"]:
         raise OutputError(_where(path, "build_id: missing (rounds could not be tied to this build)" + rebuild))
     known = manifest.get("file_identity")
-    if not isinstance(known, dict) or not all(isinstance(v, dict) for v in known.values()):
+    if not isinstance(known, dict):
         raise OutputError(_where(path, "file_identity: missing or not an object (no file could be checked)" + rebuild))
+    for rel, ident in known.items():
+        fields = ident if isinstance(ident, dict) else {}
+        counts = [fields.get("bytes"), *([fields["rows"]] if "rows" in fields else [])]
+        if not isinstance(fields.get("sha256"), str) or not all(
+                isinstance(c, int) and not isinstance(c, bool) and c >= 0 for c in counts):
+            raise OutputError(_where(path, f"file_identity.{rel}: expected {{bytes, rows, sha256}}" + rebuild))
     for kind in manifest["policies"]:
         for rel in policy_files(manifest, kind):
             if rel not in known:
@@ -377,9 +383,11 @@ def check_round_records(records: list[Any], manifest: dict[str, Any], where: Pat
     were made for another build."""
     ours = manifest["build_id"]
     for r in records:
-        if not isinstance(r, dict) or isinstance(r.get("round"), bool) or not isinstance(r.get("round"), int) \
-                or not isinstance(r.get("tasks", {}), dict):
-            raise OutputError(f"{where}: not a list of round records")
+        k = r.get("round") if isinstance(r, dict) else None
+        tasks = r.get("tasks", {}) if isinstance(r, dict) else None
+        if isinstance(k, bool) or not isinstance(k, int) or k < 1 or not isinstance(tasks, dict) \
+                or not all(isinstance(s, dict) for s in tasks.values()):
+            raise OutputError(f"{where}: not a list of round records (each with a round >= 1 and task summaries)")
         if r.get("build_id") != ours:
             raise OutputError(
                 f"{where}: round {r['round']} was made for another build (build "

@@ -271,7 +271,7 @@ def _conservative_scorer(job: _Round, q_of: QFunction) -> Scorer:
         shared = pq.read_table(path, columns=["shared"]).column(0).to_numpy()
         q = q_of(i, name, path, advance)
         check_q_finite(q, name, str(path))
-        prev_ema = job.previous["tasks"][name].get("tau_ema") if job.previous else None
+        prev_ema = _previous_tau(job, name)
         w = conservative_weights(
             q, shared, params["percentile"], TauState(prev_ema), params["tau_floor"],
             params["tau_ceiling"], params["tau_decay"], job.steps,
@@ -280,6 +280,17 @@ def _conservative_scorer(job: _Round, q_of: QFunction) -> Scorer:
         return columns, weight_summary(w, shared, read_oracle(job.out, job.policy, name))
 
     return score
+
+
+def _previous_tau(job: _Round, name: str) -> float | None:
+    """The tau running average round k-1 ended with for task ``name`` (None: this is round 1)."""
+    if job.previous is None:
+        return None
+    ema = job.previous["tasks"].get(name, {}).get("tau_ema")
+    if isinstance(ema, bool) or not isinstance(ema, int | float) or not np.isfinite(ema):
+        raise OutputError(f"round {job.k - 1}'s record has no tau running average for task {name!r} "
+                          f"(tau_ema {ema!r}); rescore round {job.k - 1} again")
+    return float(ema)
 
 
 def read_oracle(out: Path, policy: str, task: str) -> np.ndarray | None:

@@ -264,3 +264,30 @@ def test_a_round_record_without_identity_is_refused(rescored):
     _edit(rescored, lambda m: m["policies"]["cuds"]["rounds"][0].pop("file_identity"))
     with pytest.raises(OutputError, match="has no file_identity .* rescore again"):
         api.rescore(rescored, "cuds", rescored.parent / "critic")
+
+
+@pytest.mark.parametrize(("change", "match"), [
+    (lambda r: r.__setitem__("round", "1"), "not a list of round records"),
+    (lambda r: r.__setitem__("round", -1), "not a list of round records"),
+    (lambda r: r["tasks"].__setitem__("a", 5), "not a list of round records"),
+    (lambda r: r["tasks"]["a"].__setitem__("tau_ema", "x"), "round 1's record has no tau running average for task 'a'"),
+    (lambda r: r["tasks"].pop("b"), "round 1's record has no tau running average for task 'b'"),
+    (lambda r: r["file_identity"].__setitem__("a.parquet", 7), "round 1's record records no identity"),
+])
+def test_edited_round_records_are_refused(rescored, change, match):
+    _edit(rescored, lambda m: change(m["policies"]["cuds"]["rounds"][0]))
+    before = snapshot(rescored.parent)
+    assert_one_line_error(run("rescore", rescored, "--policy", "cuds", "--critic", rescored.parent / "critic", "-q"),
+                          match)
+    assert snapshot(rescored.parent) == before
+
+
+@pytest.mark.parametrize(("change", "match"), [
+    (lambda ident: ident.__setitem__("rows", "many"), "expected {bytes, rows, sha256}"),
+    (lambda ident: ident.pop("sha256"), "expected {bytes, rows, sha256}"),
+    (lambda ident: ident.__setitem__("bytes", -1), "expected {bytes, rows, sha256}"),
+])
+def test_edited_file_identities_are_refused(rescored, change, match):
+    _edit(rescored, lambda m: change(next(iter(m["file_identity"].values()))))
+    assert_one_line_error(run("export", rescored, "--format", "parquet", "--dest", rescored.parent / "x",
+                              "--weights", "resample"), match)
