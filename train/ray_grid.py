@@ -50,12 +50,16 @@ def train_chunks(out: Path, chunks: Sequence[Sequence[Any]], config: TrainConfig
     """Train every chunk (a list of :class:`train.compare.RunRef`) as one Ray task;
     ``done(chunk)`` is called in the driver as each finishes, in finishing order."""
     from relabel.engines.ray import ray_map
+    from relabel.errors import RelabelError
 
     cfg = worker_config(config)
     gpus = 1 if cfg.device.startswith("cuda") else 0
-    ray_map(_train_chunk, (out, cfg, fit_many), [(list(chunk),) for chunk in chunks], address=address,
-            workers=None, num_gpus=gpus, errors=(TrainError,), failure=TrainError,
-            done=None if done is None else lambda i, _: done(chunks[i]))
+    try:
+        ray_map(_train_chunk, (out, cfg, fit_many), [(list(chunk),) for chunk in chunks], address=address,
+                workers=None, num_gpus=gpus, errors=(TrainError,), failure=TrainError,
+                done=None if done is None else lambda i, _: done(chunks[i]))
+    except RelabelError as exc:  # joining the cluster (an address nothing answers at)
+        raise TrainError(str(exc)) from None
 
 
 def _train_chunk(shared: tuple[Path, TrainConfig, Callable[..., Any] | None], chunk: list[Any]) -> None:

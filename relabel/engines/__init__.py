@@ -10,6 +10,7 @@ paths: a cluster needs a filesystem shared by every node.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,6 +36,28 @@ def check_engine(engine: str) -> None:
             raise MissingDependencyError("ray[data] (needed by --engine ray)", "'relabel[ray]'")
 
 
+#: seconds to wait for a cluster address to answer before saying it does not (ray.init waits minutes)
+CONNECT_TIMEOUT_S = 10.0
+
+
+def check_reachable(address: str, timeout: float = CONNECT_TIMEOUT_S) -> None:
+    """Refuse a Ray cluster address (``HOST:PORT`` or ``ray://HOST:PORT``) that nothing answers
+    at within ``timeout`` seconds; ``auto`` and ``local`` are Ray's own and not checked."""
+    import socket
+
+    if address in ("auto", "local"):
+        return
+    host, sep, port = address.split("://", 1)[-1].rpartition(":")
+    if not sep or not host or not port.isdigit():
+        raise OutputError(f"--ray-address {address!r}: expected HOST:PORT, ray://HOST:PORT or auto")
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout).close()
+    except (OSError, OverflowError) as exc:
+        why = "no answer" if isinstance(exc, TimeoutError) else getattr(exc, "strerror", None) or str(exc)
+        raise OutputError(f"--ray-address {address}: cannot connect within {timeout:g} s ({why}); "
+                          "is the cluster running there?") from None
+
+
 @dataclass(frozen=True)
 class Engine:
     """Where a rescore computes its Q-values and a build writes its units.
@@ -53,6 +76,9 @@ class Engine:
         check_engine(self.kind)
         if self.workers < 1:
             raise OutputError(f"--workers {self.workers}: expected 1 or more")
+        address = self.address or os.environ.get("RAY_ADDRESS")
+        if self.kind == "ray" and address:  # before any work: a build reads its source first
+            check_reachable(address)
 
     def q_values(self, out: Path, manifest: dict[str, Any], policy: str, critic: str | Path | None,
                  q_file: str | Path | None, batch_rows: int) -> Any:

@@ -86,6 +86,9 @@ def start_ray(address: str | None, workers: int | None) -> Any:
         address = address or os.environ.get("RAY_ADDRESS")
         # Quiet: no worker logs and no start-up banner, so an error stays the CLI's one line.
         if address:
+            from relabel.engines import check_reachable
+
+            check_reachable(address)  # at once, instead of ray.init's minutes of retries
             ray.init(address=address, log_to_driver=False, logging_level=logging.WARNING)
         else:
             ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING)
