@@ -99,8 +99,9 @@ def _describe(f: _Feature) -> dict[str, Any]:
 
 
 class _Stats:
-    """Statistics of one feature over episodes, aggregated as LeRobot aggregates them: exact
-    min, max, mean and std; quantiles as the count-weighted mean of the episodes' quantiles."""
+    """Statistics of columns (every feature's, side by side) over episodes, aggregated as LeRobot
+    aggregates them: exact min, max, mean and std; quantiles as the count-weighted mean of the
+    episodes' quantiles."""
 
     def __init__(self) -> None:
         self.count = 0
@@ -127,7 +128,7 @@ class _Stats:
 
 
 def episode_stats(values: np.ndarray) -> dict[str, np.ndarray]:
-    """LeRobot's per-episode statistics of one feature; ``values`` (n, d) float64."""
+    """LeRobot's per-episode statistics of each column of ``values`` (n, d) float64."""
     qs = np.quantile(values, QUANTILES, axis=0)
     return {"min": values.min(axis=0), "max": values.max(axis=0), "mean": values.mean(axis=0),
             "std": values.std(axis=0), "count": np.array([len(values)]),
