@@ -76,14 +76,16 @@ class TaskPlan:
 
 def _plan(ctx: Context, own: np.ndarray, shared: np.ndarray, shared_rewards: np.ndarray,
           shared_terminals: np.ndarray) -> TaskPlan:
-    rows = np.concatenate([own, shared]).astype(np.int64)
+    rows = np.concatenate([own, shared]).astype(np.int64, copy=False)
+    is_shared = np.ones(len(rows), dtype=bool)
+    is_shared[: len(own)] = False
     return TaskPlan(
         rows=rows,
-        rewards=np.concatenate([ctx.rewards[own], shared_rewards]).astype(np.float32),
-        terminals=np.concatenate([ctx.terminals[own], shared_terminals]).astype(bool),
+        rewards=np.concatenate([ctx.rewards[own], shared_rewards]).astype(np.float32, copy=False),
+        terminals=np.concatenate([ctx.terminals[own], shared_terminals]).astype(bool, copy=False),
         weights=np.ones(len(rows), dtype=np.float32),
-        shared=np.r_[np.zeros(len(own), bool), np.ones(len(shared), bool)],
-        source_tasks=ctx.tasks[rows].astype(np.int16),
+        shared=is_shared,
+        source_tasks=ctx.tasks[rows].astype(np.int16, copy=False),
     )
 
 
