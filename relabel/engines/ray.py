@@ -92,7 +92,22 @@ def start_ray(address: str | None, workers: int | None) -> Any:
             ray.init(address=address, log_to_driver=False, logging_level=logging.WARNING)
         else:
             ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING)
+    quiet_ray_data()
     return ray
+
+
+def quiet_ray_data() -> None:
+    """Ray Data logs each execution at INFO and draws its own progress bars on its own logger,
+    which ray.init's ``logging_level`` does not reach: warnings and errors only (the CLI has its
+    own bars and ``--quiet``)."""
+    logging.getLogger("ray.data").setLevel(logging.WARNING)
+    with contextlib.suppress(ImportError, AttributeError):  # a Ray Data without these settings
+        from ray.data import DataContext
+
+        context = DataContext.get_current()
+        context.enable_progress_bars = False
+        if hasattr(context, "print_on_execution_start"):
+            context.print_on_execution_start = False
 
 
 def score_files(files: list[tuple[str, int]], critic_path: str, n_tasks: int, n_rows: int, workers: int,

@@ -91,6 +91,9 @@ def write_bytes(path: Path, data: bytes) -> None:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
+    except OSError as exc:  # a failed write names no file: name the one being written
+        discard(tmp)
+        raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from None
     except BaseException:
         discard(tmp)
         raise

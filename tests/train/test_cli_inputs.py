@@ -163,7 +163,8 @@ def test_a_full_disk_during_training_is_one_line(fake_out, tmp_path):
                            preexec_fn=limited, capture_output=True, text=True, timeout=300)
     assert child.returncode == 2, child.stderr[-2000:]
     lines = [ln for ln in child.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1 and "File too large" in lines[0], child.stderr[-2000:]
+    assert len(lines) == 1 and lines[0].startswith(f"error: {tmp_path / 'run'}/"), child.stderr[-2000:]
+    assert lines[0].endswith(": File too large")  # WHERE: what, the file named
     assert "Traceback" not in child.stderr and "Aborted" not in child.stderr
     assert _files(fake_out) == before
 
