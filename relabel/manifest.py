@@ -128,10 +128,20 @@ def _check_integrity_fields(manifest: dict[str, Any], path: Path) -> None:
         if not isinstance(fields.get("sha256"), str) or not all(
                 isinstance(c, int) and not isinstance(c, bool) and c >= 0 for c in counts):
             raise OutputError(_where(path, f"file_identity.{rel}: expected {{bytes, rows, sha256}}" + rebuild))
+    listed: set[str] = set()
     for kind in manifest["policies"]:
         for rel in policy_files(manifest, kind):
             if rel not in known:
                 raise OutputError(_where(path, f"file_identity: no entry for {rel}" + rebuild))
+        for rel in manifest["policies"][kind]["files"]["parquet"].values():
+            if rel in listed:  # one file read as the rows of two tasks
+                raise OutputError(_where(path, f"policies.{kind}.files.parquet: {rel} is listed twice" + rebuild))
+            listed.add(rel)
+    if manifest.get("layout") == "views":  # the shards hold every source row the labels point into
+        held = sum(known[rel].get("rows", 0) for rel in manifest["transitions"]["shards"] if rel in known)
+        if held != manifest["transitions"]["rows"]:
+            raise OutputError(_where(path, f"transitions: rows {manifest['transitions']['rows']}, its shards hold "
+                                           f"{held}" + rebuild))
 
 
 def _check_task_order(manifest: dict[str, Any], path: Path) -> None:
@@ -286,6 +296,9 @@ def _check_schema(out: Path, rel: str, manifest: dict[str, Any]) -> None:
     except (OSError, pa.ArrowException) as exc:
         raise OutputError(f"{path}: not a readable Parquet file ({exc})") from None
     shards = shard_paths(manifest)
+    problem = _task_problem(path, schema.metadata, rel, manifest)
+    if problem:
+        raise OutputError(problem)
     if shards and rel not in shards:  # a views label table
         missing = [c for c in LABEL_COLUMNS if c not in schema.names]
         if missing:
@@ -302,6 +315,16 @@ def _check_schema(out: Path, rel: str, manifest: dict[str, Any]) -> None:
         if size != manifest[key]:
             raise OutputError(f"{path}: column {col!r} has {size} values per row, the manifest's "
                               f"{key} says {manifest[key]}")
+
+
+def _task_problem(path: Path, metadata: dict[bytes, bytes] | None, rel: str, manifest: dict[str, Any]) -> str | None:
+    """A task file names its task in its metadata (relabel's writers do): the manifest must list it
+    for that task, or a swap of two tasks' files in the manifest would go unseen."""
+    task = (metadata or {}).get(b"task", b"").decode(errors="replace")
+    listed = [t for entry in manifest["policies"].values() for t, r in entry["files"]["parquet"].items() if r == rel]
+    if not task or not listed or task in listed:
+        return None
+    return f"{path}: holds the rows of task {task!r}, the manifest lists it for {listed[0]!r}; rebuild the folder"
 
 
 def _shard_problem(path: Path, metadata: dict[bytes, bytes] | None, k: int, shard_rows: int) -> str | None:
@@ -344,6 +367,9 @@ def damaged_files(out: str | Path, manifest: dict[str, Any], full: bool = True) 
     for k, rel in enumerate(shard_paths(manifest)):
         if (out / rel).is_file():
             problems.append(_shard_problem(out / rel, _metadata(out / rel), k, manifest["transitions"]["shard_rows"]))
+    for rel in dict.fromkeys(r for entry in manifest["policies"].values() for r in entry["files"]["parquet"].values()):
+        if (out / rel).is_file():
+            problems.append(_task_problem(out / rel, _metadata(out / rel), rel, manifest))
     return [p for p in problems if p]
 
 

@@ -207,6 +207,19 @@ def _shard_rows(m) -> None:
         m["policies"]["uds"]["tasks"] = dict(reversed(m["policies"]["uds"]["tasks"].items()))
 
 
+def _transition_rows(m) -> None:
+    if m.get("layout") == "views":
+        m["transitions"]["rows"] -= 7  # still within what the shards could hold
+    else:
+        m["policies"]["uds"]["files"]["parquet"]["a"] = m["policies"]["uds"]["files"]["parquet"]["b"]
+
+
+def _swap_files(m) -> None:
+    for entry in m["policies"].values():
+        files = entry["files"]["parquet"]
+        files["a"], files["b"] = files["b"], files["a"]
+
+
 MANIFEST_EDITS = {
     "no file_identity": (lambda m: m.pop("file_identity"), "file_identity: missing"),
     "file_identity emptied": (lambda m: m.__setitem__("file_identity", {}), "file_identity: no entry for"),
@@ -214,6 +227,8 @@ MANIFEST_EDITS = {
     "tasks reversed": (_reverse_tasks, "are not in the order of"),
     "shards reordered": (_reorder_shards, "rebuild the folder"),
     "shard_rows edited": (_shard_rows, "rebuild the folder"),
+    "transition rows edited": (_transition_rows, "rebuild the folder"),
+    "two tasks' files swapped": (_swap_files, "holds the rows of task 'b', the manifest lists it for 'a'"),
 }
 
 
