@@ -15,7 +15,11 @@ temporary worktree, e.g. the commit before the single-engine change) in fp32 and
 own defaults. Every case runs in a fresh subprocess (so the two engines never share a process),
 warms up, then times ``--updates`` updates; cases are run round-robin for ``--rounds`` rounds
 so load from other processes hits them alike. The table shows the median run-updates/s and the
-ratio against this checkout's fp32 case of the same round.
+ratio against this checkout's fp32 case of the same round, and a roofline: the FLOPs of one
+update (``torch.utils.flop_counter`` on an eager copy of the model: forward and backward of every
+loss), the GFLOP/s the case reached, and that as a percentage of the ``torch.mm`` rate measured in
+the same subprocess at the case's dtype (a square product of the batch's size class, so the
+ceiling is the matmul rate this machine reaches, not a datasheet's).
 
     python benchmarks/bench_grid.py [--shape experiments|paper] [--runs 15] [--rounds 3]
         [--updates 20] [--baseline ab61fd5] [--threads 2] [--device cpu]
@@ -80,6 +84,8 @@ def worker(args: argparse.Namespace) -> None:
     )  # fmt: skip
     batch = batch.map(lambda v: v.to(args.device))
     model = Model(cfg, obs_dim, act_dim, tasks, n_runs=runs, seeds=list(range(runs)))
+    flops = update_flops(Model, cfg, batch, obs_dim, act_dim, tasks, runs)
+    peak = mm_rate(torch, args.device, torch.bfloat16 if args.precision == "bf16" else torch.float32)
     start = time.perf_counter()
     for _ in range(args.warmup):
         model.update(batch)
@@ -90,7 +96,38 @@ def worker(args: argparse.Namespace) -> None:
         model.update(batch)
     _sync(torch, args.device)
     seconds = time.perf_counter() - start
-    print(json.dumps({"run_updates_per_s": runs * args.updates / seconds, "warmup_s": warm_s}))
+    gflops = flops * args.updates / seconds / 1e9
+    print(json.dumps({"run_updates_per_s": runs * args.updates / seconds, "warmup_s": warm_s,
+                      "gflop_per_update": flops / 1e9, "gflops": gflops, "mm_gflops": peak}))  # fmt: skip
+
+
+def update_flops(Model: type, cfg: object, batch: object, obs_dim: int, act_dim: int, tasks: int, runs: int) -> float:
+    """FLOPs of one update of the whole ensemble, counted on an eager model of the same config
+    (``torch.compile`` changes how the work runs, not how much there is)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    eager = Model(cfg.model_copy(update={"compile": False}), obs_dim, act_dim, tasks, n_runs=runs,  # type: ignore[attr-defined]
+                  seeds=list(range(runs)))  # fmt: skip
+    eager.update(batch)  # lazily built state (optimiser moments) outside the count
+    with FlopCounterMode(display=False) as counter:
+        eager.update(batch)
+    return float(counter.get_total_flops())
+
+
+def mm_rate(torch: object, device: str, dtype: object, n: int = 1024, reps: int = 20) -> float:
+    """GFLOP/s of an n x n x n ``torch.mm`` at ``dtype`` on ``device``, the best of 3 timings."""
+    a = torch.randn(n, n, device=device).to(dtype)  # type: ignore[attr-defined]
+    b = torch.randn(n, n, device=device).to(dtype)  # type: ignore[attr-defined]
+    best = float("inf")
+    for _ in range(3):
+        torch.mm(a, b)  # type: ignore[attr-defined]
+        _sync(torch, device)
+        start = time.perf_counter()
+        for _ in range(reps):
+            torch.mm(a, b)  # type: ignore[attr-defined]
+        _sync(torch, device)
+        best = min(best, time.perf_counter() - start)
+    return 2 * n**3 * reps / best / 1e9
 
 
 def _sync(torch: object, device: str) -> None:
@@ -150,21 +187,29 @@ def main() -> None:
         table: dict[str, list[float]] = {}
         ratios: dict[str, list[float]] = {}
         warm: dict[str, float] = {}
+        roof: dict[str, list[tuple[float, float, float]]] = {}
         for _ in range(args.rounds):
             got = {}
             for label, root, precision, compile_ in cases(args.baseline):
                 result = run_case(args, tree if root else None, precision, compile_)
                 got[label] = result["run_updates_per_s"]
                 warm[label] = result["warmup_s"]
+                if "gflops" in result:  # engines before the roofline print no FLOPs
+                    roof.setdefault(label, []).append((result["gflop_per_update"], result["gflops"], result["mm_gflops"]))
                 table.setdefault(label, []).append(got[label])
             for label, value in got.items():
                 ratios.setdefault(label, []).append(value / got["this fp32"])
         print(f"shape {args.shape}, {args.runs} runs, {args.threads} threads, {args.device}; "
               f"median of {args.rounds} rounds x {args.updates} updates")  # fmt: skip
-        print(f"{'case':28s} {'run-updates/s':>14s} {'vs this fp32':>13s} {'warm-up s':>10s}")
+        print(f"{'case':28s} {'run-updates/s':>14s} {'vs this fp32':>13s} {'warm-up s':>10s} "
+              f"{'GFLOP/update':>13s} {'GFLOP/s':>8s} {'mm GFLOP/s':>11s} {'of mm':>6s}")  # fmt: skip
         for label, values in table.items():
-            print(f"{label:28s} {statistics.median(values):14.1f} {statistics.median(ratios[label]):12.2f}x "
-                  f"{warm[label]:10.1f}")  # fmt: skip
+            line = (f"{label:28s} {statistics.median(values):14.1f} {statistics.median(ratios[label]):12.2f}x "
+                    f"{warm[label]:10.1f}")  # fmt: skip
+            if label in roof:
+                per, got, mm = (statistics.median(r[i] for r in roof[label]) for i in range(3))
+                line += f" {per:13.3f} {got:8.1f} {mm:11.1f} {100 * got / mm:5.0f}%"
+            print(line)
     finally:
         if tree:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", tree], check=False)
