@@ -70,28 +70,31 @@ def prepare(spec: Spec, download: bool = False, progress: bool = False,
 
 def effective_batches(prep: Prepared, plan: TaskPlan, batch_rows: int = BATCH_ROWS
                       ) -> Iterator[pa.RecordBatch]:
-    """Materialize a plan as record batches of the effective schema, in plan order."""
+    """Materialize a plan as record batches of the effective schema, in plan order.
+
+    Rows are gathered with ``np.take``, a few times faster than fancy indexing at these shapes.
+    """
     cols = prep.data.columns
-    ends = segment_ends(plan.rows, cols.episodes[plan.rows])
+    ends = segment_ends(plan.rows, np.take(cols.episodes, plan.rows))
     schema = effective_schema(cols.obs.shape[1], cols.actions.shape[1])
     for start in range(0, len(plan.rows), batch_rows):
         sl = slice(start, start + batch_rows)
         rows = plan.rows[sl]
         terminal = plan.terminals[sl]
-        timeout = (cols.timeouts[rows] | ends[sl]) & ~terminal
+        timeout = (np.take(cols.timeouts, rows) | ends[sl]) & ~terminal
         yield pa.RecordBatch.from_arrays(
             [
-                vectors(cols.obs[rows]),
-                vectors(cols.actions[rows]),
-                vectors(cols.next_obs[rows]),
+                vectors(np.take(cols.obs, rows, axis=0)),
+                vectors(np.take(cols.actions, rows, axis=0)),
+                vectors(np.take(cols.next_obs, rows, axis=0)),
                 arrow_array(plan.rewards[sl]),
                 arrow_array(terminal),
                 arrow_array(timeout),
                 arrow_array(plan.weights[sl]),
                 arrow_array(plan.shared[sl]),
                 arrow_array(plan.source_tasks[sl]),
-                arrow_array(cols.episodes[rows]),
-                arrow_array(cols.steps[rows]),
+                arrow_array(np.take(cols.episodes, rows)),
+                arrow_array(np.take(cols.steps, rows)),
                 arrow_array(rows),
             ],
             schema=schema,

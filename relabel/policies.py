@@ -81,11 +81,11 @@ def _plan(ctx: Context, own: np.ndarray, shared: np.ndarray, shared_rewards: np.
     is_shared[: len(own)] = False
     return TaskPlan(
         rows=rows,
-        rewards=np.concatenate([ctx.rewards[own], shared_rewards]).astype(np.float32, copy=False),
-        terminals=np.concatenate([ctx.terminals[own], shared_terminals]).astype(bool, copy=False),
+        rewards=np.concatenate([np.take(ctx.rewards, own), shared_rewards]).astype(np.float32, copy=False),
+        terminals=np.concatenate([np.take(ctx.terminals, own), shared_terminals]).astype(bool, copy=False),
         weights=np.ones(len(rows), dtype=np.float32),
         shared=is_shared,
-        source_tasks=ctx.tasks[rows].astype(np.int16, copy=False),
+        source_tasks=np.take(ctx.tasks, rows).astype(np.int16, copy=False),
     )
 
 
