@@ -149,3 +149,9 @@ SEEDS[cqlcore]=3
 RUN_DIR[cqlcore]=runs/learner/v4/pointmaze-medium-3goals-cql_small
 CONF[cqlcore]=experiments/learner/cql_small.yaml
 NICE[cqlcore]=5
+# RCE in the paper's comparison on the paper-way data (issue 29), its own run folder beside v4learned.
+SPEC[v4rce]=specs/metaworld_door_drawer_learned.yaml
+POLICIES[v4rce]=rce
+SEEDS[v4rce]=6
+RUN_DIR[v4rce]=runs/compare/v4-table1/metaworld-door-drawer-learned
+CONF[v4rce]=experiments/learner/rce_v4.yaml
