@@ -81,6 +81,7 @@ def main() -> None:
     if args.load_worker:
         print(json.dumps(load_worker(args)))
         return
+    Path(args.dest).mkdir(parents=True, exist_ok=True)
     if args.export is None:
         if args.out is None:
             parser.error("give a build folder or --export")
