@@ -111,22 +111,27 @@ def network_parameters(cfg: TrainConfig, obs_dim: int, act_dim: int, n_tasks: in
 def check_network_memory(cfg: TrainConfig, obs_dim: int, act_dim: int, n_tasks: int, n_runs: int,
                          device: str | torch.device) -> None:
     """Refuse networks that cannot fit before they are allocated: 16 bytes a parameter (float32
-    weights, gradients and Adam's two moments) against the device's free memory.
+    weights, gradients and Adam's two moments), plus a batch's activations (each row through the
+    twin critics for its data, next and 3 x ``n_sampled_actions`` sampled actions, and the actor;
+    float32, as kept for the backward pass), against the device's free memory.
 
     Raises:
         ConfigError: with the estimate and what is available.
     """
     from relabel.capacity import available_memory, size_text
 
-    needed = 16 * n_runs * network_parameters(cfg, obs_dim, act_dim, n_tasks)
+    rows = n_runs * n_tasks * cfg.batch_per_task
+    passes = 2 + 3 * cfg.n_sampled_actions
+    activations = 4 * rows * (2 * passes * sum(cfg.critic_hidden) + passes * sum(cfg.actor_hidden))
+    needed = 16 * n_runs * network_parameters(cfg, obs_dim, act_dim, n_tasks) + activations
     device = torch.device(device)
     have = torch.cuda.mem_get_info(device)[0] if device.type == "cuda" and torch.cuda.is_available() \
         else available_memory()
     if needed > have:
         raise ConfigError(
-            f"actor_hidden {list(cfg.actor_hidden)}, critic_hidden {list(cfg.critic_hidden)}: the networks of "
-            f"{n_runs} run(s) would need about {size_text(needed)} of memory (weights, gradients, optimiser "
-            f"state), {size_text(have)} is available on {device}"
+            f"actor_hidden {list(cfg.actor_hidden)}, critic_hidden {list(cfg.critic_hidden)}, batch_per_task "
+            f"{cfg.batch_per_task}: the networks of {n_runs} run(s) would need about {size_text(needed)} of memory "
+            f"(weights, gradients, optimiser state, a batch's activations), {size_text(have)} is available on {device}"
         )
 
 

@@ -132,6 +132,16 @@ def fit_many(
     return _train(out, jobs, config, resume, progress, hooks)
 
 
+def _check_memory(out: Path, config: TrainConfig, n_runs: int) -> None:
+    """Networks and batches that cannot fit are refused before any data is loaded or sampled."""
+    from train.agent import check_network_memory
+    from train.data import read_manifest
+
+    manifest = read_manifest(out)
+    check_network_memory(config, int(manifest["obs_dim"]), int(manifest["act_dim"]), len(manifest["tasks"]),
+                         n_runs, config.device)
+
+
 def is_rescored(out: str | Path, policy: str) -> bool:
     """Whether the build says ``policy`` is relabelled in rounds during training (its manifest's
     policy facts; for older builds, those of the policy's kind)."""
@@ -159,6 +169,7 @@ def _train(out: Path, jobs: list[Job], config: TrainConfig, resume: bool, progre
         listed = ", ".join(f"{p}: {a}" for p, a in algorithms.items())
         raise TrainError(f"jobs: one stacked model trains one algorithm, these policies need several ({listed})")
     config = config.replace(algorithm=next(iter(algorithms.values())))
+    _check_memory(out, config, len(jobs))
     folders = [j.run_dir.resolve() for j in jobs]
     if len(set(folders)) < len(folders):
         raise TrainError("jobs: two runs share a run folder")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import pytest
 import yaml
 from typer.testing import CliRunner
 
@@ -169,13 +170,18 @@ def test_a_full_disk_during_training_is_one_line(fake_out, tmp_path):
     assert _files(fake_out) == before
 
 
-def test_networks_too_large_for_memory_are_refused_up_front(fake_out, tmp_path):
+@pytest.mark.parametrize(("changes", "match"), [
+    ({"actor_hidden": [100000, 100000]}, "actor_hidden [100000, 100000], critic_hidden [16, 16], batch_per_task 8"),
+    ({"critic_hidden": [50000, 50000, 50000]}, "critic_hidden [50000, 50000, 50000]"),
+    ({"batch_per_task": 10**9}, "batch_per_task 1000000000: the networks of 1 run(s)"),
+])
+def test_networks_too_large_for_memory_are_refused_up_front(fake_out, tmp_path, changes, match):
     import resource
 
-    config = _tiny_config(tmp_path, actor_hidden=[100000, 100000])
     args = ["fit", str(fake_out), "--policy", "uds", "--steps", "2", "--profile", "cpu", "--quiet",
-            "--config", str(config), "--run-dir", str(tmp_path / "run")]
+            "--config", str(_tiny_config(tmp_path, **changes)), "--run-dir", str(tmp_path / "run")]
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    line = _one_line(runner.invoke(app, args), "actor_hidden [100000, 100000], critic_hidden [16, 16]: the networks")
-    assert "GB of memory (weights, gradients, optimiser state)" in line and "available on cpu" in line
+    line = _one_line(runner.invoke(app, args), match)
+    assert "B of memory (weights, gradients, optimiser state, a batch's activations)" in line
+    assert "available on cpu" in line
     assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 500_000  # KiB: nothing allocated
