@@ -135,29 +135,31 @@ def run_floor(spec_path: Path, out: Path) -> float:
     return time.perf_counter() - t0
 
 
-def rewrite_outputs(out: Path, floor: Path) -> float:
-    """Seconds ``pq.write_table`` takes to write every Parquet table of ``out`` again (read back
-    first, not timed) with the build writer's compression, dictionary and row-group settings."""
+def rewrite_outputs(out: Path, floor: Path) -> tuple[float, float]:
+    """Wall and CPU seconds ``pq.write_table`` takes to write every Parquet table of ``out`` again
+    (read back first, not timed) with the build writer's compression, dictionary and row-group
+    settings."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     from relabel.api import BATCH_ROWS
 
-    wall = 0.0
+    wall = cpu = 0.0
     for path in sorted(out.glob("*/*.parquet")):
         table = pq.read_table(path)
         scalars = [f.name for f in table.schema if not pa.types.is_fixed_size_list(f.type)]
         target = floor / path.relative_to(out)
         target.parent.mkdir(parents=True, exist_ok=True)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         pq.write_table(table, target, compression="zstd", use_dictionary=scalars, row_group_size=BATCH_ROWS)
-        wall += time.perf_counter() - t0
-    return wall
+        wall, cpu = wall + time.perf_counter() - t0, cpu + time.process_time() - c0
+    return wall, cpu
 
 
 def child(which: str, spec_path: str, out: str) -> None:
+    cpu = None
     if which == "rewrite":  # spec_path: the build's output folder, out: where to write again
-        wall = rewrite_outputs(Path(spec_path), Path(out))
+        wall, cpu = rewrite_outputs(Path(spec_path), Path(out))
         peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     elif which == "floor":
         wall = run_floor(Path(spec_path), Path(out))
@@ -171,8 +173,9 @@ def child(which: str, spec_path: str, out: str) -> None:
     else:  # the CLI as a user runs it: a fresh process, start to exit
         t0 = time.perf_counter()
         subprocess.run([RELABEL, "build", spec_path, "--out", out, "--quiet"], check=True, capture_output=True)
-        wall, peak = time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * 1024
-    print(json.dumps({"wall_s": wall, "peak_rss": peak}))
+        usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+        wall, peak, cpu = time.perf_counter() - t0, usage.ru_maxrss * 1024, usage.ru_utime + usage.ru_stime
+    print(json.dumps({"wall_s": wall, "peak_rss": peak, "cpu_s": cpu}))
 
 
 def measure(which: str, spec: Path, out: Path) -> dict:
@@ -245,7 +248,10 @@ def bench_spec(spec_path: Path, repeat: int) -> None:
     print(f"relabel build (CLI, warm cache)         {cli:8.2f} s   ratio {cli / floor:.2f}x   "
           f"peak RSS {min(r['peak_rss'] for r in runs['cli']) / 2**20:7.0f} MiB")
     ratios = [c["wall_s"] / f["wall_s"] for c, f in zip(runs["cli"], runs["floor"], strict=True)]
-    print("per repeat: " + ", ".join(f"{r:.2f}x" for r in ratios))
+    print("per repeat (wall): " + ", ".join(f"{r:.2f}x" for r in ratios) + f"; median {np.median(ratios):.2f}x")
+    cli_cpu, floor_cpu = (min(r["cpu_s"] for r in runs[k]) for k in ("cli", "floor"))
+    print(f"CPU seconds (user + system, best of): build {cli_cpu:.2f}, floor {floor_cpu:.2f}, "
+          f"ratio {cli_cpu / floor_cpu:.2f}x (the load moves it less than wall time)")
 
 
 def report(args: argparse.Namespace, runs: dict[str, list[dict]], sizes: dict[str, int], floor_bytes: int) -> None:
