@@ -12,10 +12,13 @@ produced are kept beside the generated datasets (``$RELABEL_CACHE`` or ``~/.cach
 ``source`` hashes what was read and how: the dataset folder's real path, the observation keys,
 the position key, the cache layout and the tool version. ``identity`` hashes the ``stat`` of the
 dataset's files (size, modification and change times, inode), as Python's ``.pyc`` files key on
-their source's: a dataset written again gets a new identity, and writing its entry removes the
-entries of the source's older identities. An entry that does not load, fails a CRC, or whose
-meta, shapes or content fingerprint disagree with what was asked for is removed and the dataset
-read again: a damaged entry is never trusted. ``RELABEL_COLUMN_CACHE=0`` reads without it.
+their source's: a dataset written again gets a new identity. Writing an entry removes the
+entries of the source's older identities, of datasets that are gone and of other layouts, so the
+folder holds one entry per dataset that still exists. An entry that does not load, fails a CRC,
+or whose meta, shapes or content fingerprint disagree with what was asked for is removed and the
+dataset read again: a damaged entry is never trusted. Datasets under ``MIN_SOURCE_BYTES`` (read
+in well under a second anyway, like the tests' tiny ones) are not kept. ``RELABEL_COLUMN_CACHE=0``
+reads without the cache.
 """
 
 from __future__ import annotations
@@ -35,7 +38,9 @@ from relabel.sources.base import SourceData, fingerprint_arrays
 from relabel.table import Columns
 
 #: Layout of an entry; part of every key, so a change here never reads an old entry.
-CACHE_VERSION = 1
+CACHE_VERSION = 2
+#: Datasets whose storage file is smaller are read without the cache (about 40k PointMaze rows).
+MIN_SOURCE_BYTES = 4 << 20
 CACHE_ENV = "RELABEL_COLUMN_CACHE"
 FOLDER = "columns"
 #: The files of a Minari data folder whose identity keys an entry.
@@ -86,7 +91,7 @@ def read_cached(folder: Path | None, keys: Sequence[str] | None, position_key: s
         read: reads the dataset (raising on a bad one, as without the cache).
         cache_root: where entries live; default ``$RELABEL_CACHE`` or ``~/.cache/relabel``.
     """
-    if folder is None or not cache_enabled():
+    if folder is None or not cache_enabled() or (folder / DATASET_FILES[0]).stat().st_size < MIN_SOURCE_BYTES:
         return read()
     from relabel.sources.generate.cache import default_cache_root
 
@@ -98,7 +103,7 @@ def read_cached(folder: Path | None, keys: Sequence[str] | None, position_key: s
         return data
     data = read()
     with contextlib.suppress(OSError):
-        store_entry(entry, data)
+        store_entry(entry, data, folder)
     return data
 
 
@@ -117,9 +122,9 @@ def _digest(value: Any) -> str:
     return hashlib.sha256(json.dumps(value, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def store_entry(entry: Path, data: SourceData) -> None:
-    """Write ``data``'s columns as ``entry`` (temp name, fsync, rename) and remove the entries
-    of the same source's other identities."""
+def store_entry(entry: Path, data: SourceData, folder: Path) -> None:
+    """Write ``data``, read from the dataset ``folder``, as ``entry`` (temp name, fsync, rename),
+    then remove the entries no build will read again (:func:`remove_stale_entries`)."""
     from relabel.writers import discard, publish, remove_stale_temps, temp_name
 
     entry.parent.mkdir(parents=True, exist_ok=True)
@@ -130,7 +135,7 @@ def store_entry(entry: Path, data: SourceData) -> None:
     names = sorted(data.oracle)
     arrays.update({f"oracle_{i}": data.oracle[name] for i, name in enumerate(names)})
     meta = {"layout": CACHE_VERSION, "entry": entry.stem, "rows": data.n_rows, "fingerprint": data.fingerprint,
-            "oracle": names}
+            "oracle": names, "folder": str(folder.resolve())}
     arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
     tmp = temp_name(entry)
     try:
@@ -142,10 +147,32 @@ def store_entry(entry: Path, data: SourceData) -> None:
         discard(tmp)
         raise
     publish(tmp, entry)
+    remove_stale_entries(entry)
+
+
+def remove_stale_entries(entry: Path) -> None:
+    """Remove the entries beside ``entry`` of its source's other identities, of datasets whose
+    folder is gone (a test's temporary dataset, a deleted generated one) and of other layouts."""
     source = entry.stem.rsplit("-", 1)[0]
-    for old in entry.parent.glob(f"{source}-*.npz"):
-        if old != entry:
-            old.unlink(missing_ok=True)
+    for other in entry.parent.glob("*.npz"):
+        if other == entry:
+            continue
+        if not other.stem.startswith(f"{source}-") and _entry_folder(other) is not None:
+            continue
+        other.unlink(missing_ok=True)
+
+
+def _entry_folder(entry: Path) -> Path | None:
+    """The dataset folder an entry of this layout was read from, while that folder exists."""
+    try:
+        with np.load(entry, allow_pickle=False) as z:
+            meta = json.loads(z["meta"].tobytes())
+    except Exception:  # unreadable: no build will trust it either
+        return None
+    if meta.get("layout") != CACHE_VERSION or not meta.get("folder"):
+        return None
+    folder = Path(meta["folder"])
+    return folder if folder.is_dir() else None
 
 
 def load_entry(entry: Path, origin: str) -> SourceData | None:

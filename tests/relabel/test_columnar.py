@@ -25,6 +25,11 @@ def entries(tmp_path):
     return sorted((tmp_path / "cache" / columnar.FOLDER).glob("*.npz"))  # conftest: RELABEL_CACHE
 
 
+@pytest.fixture(autouse=True)
+def _cache_small_datasets(monkeypatch):
+    monkeypatch.setattr(columnar, "MIN_SOURCE_BYTES", 0)  # the tests' datasets are tiny
+
+
 @pytest.fixture
 def reads(monkeypatch):
     """How many times a build read the Minari dataset itself."""
@@ -101,6 +106,25 @@ def test_a_dataset_written_again_gets_a_new_entry(tmp_path, point_source, reads)
     ref = build(tmp_path, {"kind": "minari", "path": str(write_point_minari(ref_root, "point-random-v0", seed=5))},
                 "ref")
     assert again[1] == ref[1]
+
+
+def test_entries_of_datasets_that_are_gone_are_removed(tmp_path, point_source):
+    build(tmp_path, point_source, "first")
+    (gone,) = entries(tmp_path)
+    stale = gone.with_name("0123456789abcdef-0123456789abcdef.npz")  # an older layout's entry
+    stale.write_bytes(b"whatever")
+    shutil.rmtree(tmp_path / "src-root")
+    other = {"kind": "minari", "path": str(write_point_minari(tmp_path / "other-root", "point-random-v0"))}
+    build(tmp_path, other, "other")  # storing its entry sweeps the folder
+    (kept,) = entries(tmp_path)
+    assert kept not in (gone, stale)
+
+
+def test_small_datasets_are_read_without_an_entry(tmp_path, point_source, reads, monkeypatch):
+    monkeypatch.setattr(columnar, "MIN_SOURCE_BYTES", 1 << 30)
+    build(tmp_path, point_source, "first")
+    build(tmp_path, point_source, "again")
+    assert reads["n"] == 2 and not entries(tmp_path)
 
 
 def test_no_entry_for_what_is_not_a_local_hdf5_minari_dataset(tmp_path):
