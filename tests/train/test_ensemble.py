@@ -232,7 +232,7 @@ def test_evaluation_holds_one_evaluator_and_writes_each_run(fake_out, tmp_path, 
             built.append(manifest["tasks"])
             self.tasks = manifest["tasks"]
 
-        def run(self, policy_fns, episodes, seed):
+        def run(self, policy_fns, episodes, seed, progress=None):
             out = []
             for r, policy_fn in enumerate(policy_fns):
                 actions = policy_fn(np.zeros((4, 3), np.float32), 1)
