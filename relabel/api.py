@@ -15,9 +15,10 @@ import numpy as np
 import pyarrow as pa
 
 from relabel import __version__
+from relabel.contract import FORMAT_VERSION, shard_paths, write_manifest
 from relabel.errors import OutputError
 from relabel.eval_env import evaluation_env
-from relabel.layout import remove_transitions, shard_paths, write_labels, write_transitions
+from relabel.layout import remove_transitions, write_labels, write_transitions
 from relabel.learned import predicted_quality
 from relabel.manifest import (  # noqa: F401  (MANIFEST, read_manifest, write_json: the public API)
     MANIFEST,
@@ -36,7 +37,7 @@ from relabel.sources import load_sources, ungenerated_sources
 from relabel.sources.base import SourceData
 from relabel.spec import GenerateSource, Spec, load_spec
 from relabel.stream import SourceFacts, Stream, open_stream, write_oracle, write_stream
-from relabel.table import FORMAT_VERSION, arrow_array, effective_schema, segment_ends, vectors
+from relabel.table import arrow_array, effective_schema, segment_ends, vectors
 from relabel.writers import remove_stale_temps
 from relabel.writers.hdf5 import HDF5PolicyFile
 from relabel.writers.minari import MinariWriter, minari_id
@@ -211,7 +212,7 @@ def build(
         manifest["file_identity"] = {
             rel: file_identity(out_dir / rel) for rel in sorted(written_files(out_dir, manifest))
         }
-        write_json(out_dir / MANIFEST, manifest)
+        manifest = write_manifest(out_dir, manifest)
     return manifest
 
 

@@ -32,7 +32,7 @@ ENGINE_CHOICES = "<local|ray>"
 
 def _print_version(value: bool) -> None:
     if value:
-        from relabel.table import FORMAT_VERSION
+        from relabel.contract import FORMAT_VERSION
 
         typer.echo(f"relabel {__version__} (format {FORMAT_VERSION})")
         raise typer.Exit()
@@ -359,7 +359,7 @@ _mount_optional()
 @app.command()
 def version() -> None:
     """Print the tool and data format versions."""
-    from relabel.table import FORMAT_VERSION
+    from relabel.contract import FORMAT_VERSION
 
     out.print(f"relabel {__version__} (format {FORMAT_VERSION})")
 

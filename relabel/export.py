@@ -16,9 +16,9 @@ from typing import Any
 
 import pyarrow as pa
 
+from relabel.contract import is_views, policy_facts
 from relabel.errors import OutputError
 from relabel.eval_env import evaluation_env
-from relabel.layout import is_views
 from relabel.manifest import make_folder, verify_build_files
 from relabel.rounds import find_round
 from relabel.table import effective_schema
@@ -233,8 +233,7 @@ def _export_minari(job: _Job, root: Path, data_format: str) -> list[str]:
 
 def _export_lerobot(job: _Job, root: Path, fps: int) -> str:
     """One LeRobot dataset of the policy; rescored policies get the per-frame scores sidecar."""
-    from relabel.manifest import policy_facts
-    from relabel.rounds import read_round_weights, read_rounds
+    from relabel.rounds import read_round_weights, round_records
 
     final = root / lerobot_name(job.manifest["spec"]["name"], job.policy)
     job.refuse_overwrite(final)
@@ -243,8 +242,8 @@ def _export_lerobot(job: _Job, root: Path, fps: int) -> str:
     info = {"relabel": job.attrs()}
     writer = LeRobotWriter(final, job.manifest["obs_dim"], job.manifest["act_dim"], tasks, fps, binary, info)
     # The sidecar keys frames by position: only where every row is written once (--weights column).
-    rounds = [0] + sorted(int(r["round"]) for r in read_rounds(job.out, job.policy, job.how.rounds_dir))
-    scored = job.how.mode == "column" and "weight" in policy_facts(job.manifest, job.policy)["round_columns"]
+    rounds = [0] + sorted(r.round for r in round_records(job.out, job.policy, job.how.rounds_dir))
+    scored = job.how.mode == "column" and "weight" in policy_facts(job.manifest, job.policy).round_columns
     try:
         for i, (name, _, batches) in enumerate(job.tasks("lerobot")):
             rows = writer.task(i)

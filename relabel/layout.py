@@ -26,11 +26,11 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from relabel.contract import is_views, read_manifest
 from relabel.table import Columns, effective_schema, segment_ends, to_matrix, vectors
 from relabel.writers import publish, temp_name, write_all
 from relabel.writers.parquet import ParquetWriter
 
-LAYOUTS = ("copies", "views")
 TRANSITIONS_DIR = "transitions"
 SHARD_ROWS = 262144  # rows per transitions shard, ~37 MB at 29-dim obs
 ROW_GROUP_ROWS = 65536  # rows per Parquet row group of a shard: the unit of work of a Ray actor
@@ -57,15 +57,6 @@ def transitions_schema(obs_dim: int, act_dim: int) -> pa.Schema:
     """Schema of a transitions shard."""
     full = effective_schema(obs_dim, act_dim)
     return pa.schema([full.field(n) for n in (*VECTOR_COLUMNS, "episode", "step", "row")])
-
-
-def is_views(manifest: dict[str, Any]) -> bool:
-    return manifest.get("layout", "copies") == "views"
-
-
-def shard_paths(manifest: dict[str, Any]) -> list[str]:
-    """Transitions shards (relative to OUT) of a views build; empty for copies."""
-    return list(manifest.get("transitions", {}).get("shards", [])) if is_views(manifest) else []
 
 
 # --- writing -----------------------------------------------------------------------------------
@@ -240,12 +231,10 @@ def read_task_table(out: Path, manifest: dict[str, Any], rel: str) -> pa.Table:
 
 def file_batches(path: Path, columns: Sequence[str], batch_rows: int = BATCH_ROWS) -> Iterator[pa.RecordBatch]:
     """Batches of ``columns`` of a task file named by path (``OUT/<policy>/<file>``), either layout."""
-    from relabel.manifest import read_manifest
-
     path = Path(path)
     meta = pq.read_schema(path).metadata or {}
     if meta.get(b"layout") != b"views":
         yield from pq.ParquetFile(path).iter_batches(batch_size=batch_rows, columns=list(columns))
         return
     out = path.parent.parent
-    yield from task_batches(out, read_manifest(out), str(path.relative_to(out)), columns, batch_rows)
+    yield from task_batches(out, read_manifest(out).dump(), str(path.relative_to(out)), columns, batch_rows)

@@ -142,15 +142,13 @@ def read_actions(path: Path, task: str, rows: int, act_dim: int) -> np.ndarray:
     return values
 
 
-def vice_scorer(out: Path, policy: str, params: dict[str, Any], actions: Path, k: int) -> Any:
+def vice_scorer(out: Path, policy: str, p: Vice, actions: Path, k: int) -> Any:
     """The scorer of VICE round ``k`` (see :mod:`relabel.rounds`): per task, a classifier of its
     reward-1 rows' (s, a) against (s, pi(s)) from ``actions``; round file columns ``reward``
     (own rows as built, shared rows D(s, a)) and ``weight`` (the build's)."""
     from relabel.layout import file_batches
     from relabel.rounds import read_oracle
     from relabel.table import to_matrix
-
-    p = Vice.model_validate(params)
 
     def score(i: int, name: str, path: Path, advance: Any) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         cols: dict[str, list[np.ndarray]] = {}

@@ -1,6 +1,8 @@
-"""The build folder's records: ``manifest.json``, the identity of every file, the folder lock.
+"""The build folder's integrity: the identity of every file, the rounds' files, the folder lock.
 
-A build writes ``OUT/manifest.json`` last. Besides the statistics it records:
+The manifest's shape is the build contract (:mod:`relabel.contract`); this module checks the
+files it names against it. A build writes ``OUT/manifest.json`` last. Besides the statistics it
+records:
 
 - ``build_id``: a fresh random id per build. Rescoring rounds carry it (``round.json`` in each
   round folder and in every round record), so a round made for one build is never read as
@@ -27,11 +29,11 @@ from typing import Any
 
 import numpy as np
 
+from relabel import contract
+from relabel.contract import FORMAT_VERSION, MANIFEST, RoundRecord, shard_paths, write_json
 from relabel.errors import OutputError
-from relabel.table import FORMAT_VERSION
-from relabel.writers import write_bytes
 
-MANIFEST = "manifest.json"
+__all__ = ["FORMAT_VERSION", "MANIFEST", "write_json"]  # the contract's, for the build's writers
 LOCK_FILE = ".relabel.lock"
 ROUND_FILE = "round.json"
 _HASH_BLOCK = 1 << 20
@@ -39,11 +41,6 @@ _HASH_BLOCK = 1 << 20
 
 def new_build_id() -> str:
     return uuid.uuid4().hex
-
-
-def write_json(path: Path, obj: Any) -> None:
-    """Write JSON atomically: temp name, fsync, rename."""
-    write_bytes(path, (json.dumps(obj, indent=2) + "\n").encode())
 
 
 def make_folder(path: Path, what: str) -> Path:
@@ -82,157 +79,15 @@ def build_lock(out: Path) -> Iterator[None]:
 # --- the manifest ------------------------------------------------------------------------------
 
 
-def _where(path: Path, field: str) -> str:
-    return f"{path}: {field}"
-
-
-def _check_shape(manifest: Any, path: Path) -> None:
-    """The fields every reader relies on, with their types; one error naming the first bad one."""
-    if not isinstance(manifest, dict):
-        raise OutputError(f"{path}: expected a JSON object, got {type(manifest).__name__}")
-    version = manifest.get("format_version")
-    if version != FORMAT_VERSION:
-        raise OutputError(f"{path}: format_version {version!r}, this tool reads {FORMAT_VERSION}")
-    spec = manifest.get("spec")
-    if not isinstance(spec, dict) or not isinstance(spec.get("name"), str):
-        raise OutputError(_where(path, "spec: missing or not a spec object"))
-    tasks = manifest.get("tasks")
-    if not isinstance(tasks, list) or not tasks or not all(isinstance(t, str) for t in tasks):
-        raise OutputError(_where(path, "tasks: expected a list of task names"))
-    for key in ("obs_dim", "act_dim"):
-        v = manifest.get(key)
-        if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
-            raise OutputError(_where(path, f"{key}: expected a positive integer, got {v!r}"))
-    policies = manifest.get("policies")
-    if not isinstance(policies, dict):
-        raise OutputError(_where(path, "policies: missing or not an object"))
-    for kind, entry in policies.items():
-        _check_policy(path, kind, entry, tasks)
-    _check_layout(manifest, path)
-    _check_integrity_fields(manifest, path)
-    _check_task_order(manifest, path)
-
-
-def _check_integrity_fields(manifest: dict[str, Any], path: Path) -> None:
-    """``build_id`` and ``file_identity`` (an entry per file readers use) are required: without
-    them no file or round could be checked, so a manifest that lacks them is not read at all."""
-    rebuild = "; rebuild the folder"
-    if not isinstance(manifest.get("build_id"), str) or not manifest["build_id"]:
-        raise OutputError(_where(path, "build_id: missing (rounds could not be tied to this build)" + rebuild))
-    known = manifest.get("file_identity")
-    if not isinstance(known, dict):
-        raise OutputError(_where(path, "file_identity: missing or not an object (no file could be checked)" + rebuild))
-    for rel, ident in known.items():
-        fields = ident if isinstance(ident, dict) else {}
-        counts = [fields.get("bytes"), *([fields["rows"]] if "rows" in fields else [])]
-        if not isinstance(fields.get("sha256"), str) or not all(
-                isinstance(c, int) and not isinstance(c, bool) and c >= 0 for c in counts):
-            raise OutputError(_where(path, f"file_identity.{rel}: expected {{bytes, rows, sha256}}" + rebuild))
-    listed: set[str] = set()
-    for kind in manifest["policies"]:
-        for rel in policy_files(manifest, kind):
-            if rel not in known:
-                raise OutputError(_where(path, f"file_identity: no entry for {rel}" + rebuild))
-        for rel in manifest["policies"][kind]["files"]["parquet"].values():
-            if rel in listed:  # one file read as the rows of two tasks
-                raise OutputError(_where(path, f"policies.{kind}.files.parquet: {rel} is listed twice" + rebuild))
-            listed.add(rel)
-    if manifest.get("layout") == "views":  # the shards hold every source row the labels point into
-        held = sum(known[rel].get("rows", 0) for rel in manifest["transitions"]["shards"] if rel in known)
-        if held != manifest["transitions"]["rows"]:
-            raise OutputError(_where(path, f"transitions: rows {manifest['transitions']['rows']}, its shards hold "
-                                           f"{held}" + rebuild))
-
-
-def _check_task_order(manifest: dict[str, Any], path: Path) -> None:
-    """``tasks`` in the order of the spec's tasks and of every policy's files and statistics:
-    a task's index is its one-hot, its critic input and its rows' ``source_task``."""
-    tasks = manifest["tasks"]
-    spec_tasks = manifest["spec"].get("tasks")
-    orders = {"spec.tasks": [t.get("name") for t in spec_tasks if isinstance(t, dict)]
-              if isinstance(spec_tasks, list) else tasks}
-    for kind, entry in manifest["policies"].items():
-        orders[f"policies.{kind}.files.parquet"] = list(entry["files"]["parquet"])
-        orders[f"policies.{kind}.tasks"] = list(entry["tasks"])
-    for where, order in orders.items():
-        if order != tasks:
-            raise OutputError(_where(path, f"tasks: {tasks} are not in the order of {where} ({order}); "
-                                           "rebuild the folder"))
-
-
-def _check_layout(manifest: dict[str, Any], path: Path) -> None:
-    """``layout`` is copies (the default) or views; views need their ``transitions`` entry."""
-    layout = manifest.get("layout", "copies")
-    if layout not in ("copies", "views"):
-        raise OutputError(_where(path, f"layout: {layout!r}, expected copies or views"))
-    if layout == "copies":
-        return
-    entry = manifest.get("transitions")
-    shards = entry.get("shards") if isinstance(entry, dict) else None
-    counts = [entry.get(k) for k in ("shard_rows", "rows")] if isinstance(entry, dict) else [None]
-    if (not isinstance(shards, list) or not shards or not all(isinstance(s, str) for s in shards)
-            or not all(isinstance(c, int) and not isinstance(c, bool) and c > 0 for c in counts)):
-        raise OutputError(_where(path, "transitions: a views build needs {shards: [paths], shard_rows, rows}"))
-    size, rows = int(entry["shard_rows"]), int(entry["rows"])  # type: ignore[index]
-    if not (len(shards) - 1) * size < rows <= len(shards) * size:
-        raise OutputError(_where(path, f"transitions: {len(shards)} shards of {size} rows cannot hold {rows} rows; "
-                                       "rebuild the folder"))
-
-
-def _check_policy(path: Path, kind: str, entry: Any, tasks: list[str]) -> None:
-    where = f"policies.{kind}"
-    if not isinstance(entry, dict):
-        raise OutputError(_where(path, f"{where}: not an object"))
-    stats, files = entry.get("tasks"), entry.get("files")
-    if not isinstance(stats, dict) or not all(isinstance(s, dict) for s in stats.values()):
-        raise OutputError(_where(path, f"{where}.tasks: missing or not an object"))
-    parquet = files.get("parquet") if isinstance(files, dict) else None
-    if not isinstance(parquet, dict):
-        raise OutputError(_where(path, f"{where}.files.parquet: missing or not an object"))
-    for task in tasks:
-        if not isinstance(parquet.get(task), str):
-            raise OutputError(_where(path, f"{where}.files.parquet.{task}: missing"))
-    if not isinstance(entry.get("rounds", []), list):
-        raise OutputError(_where(path, f"{where}.rounds: not a list"))
-
-
 def read_manifest(out: str | Path) -> dict[str, Any]:
-    """Load and check ``OUT/manifest.json``.
+    """``OUT/manifest.json`` checked against the build contract (:mod:`relabel.contract`), as
+    the JSON dict it is.
 
     Raises:
         OutputError: the folder or manifest is missing (an incomplete build), the manifest is
-            not valid JSON, of another format version, or lacks a field readers rely on.
+            not valid JSON, of another format version, or breaks the contract.
     """
-    out = Path(out)
-    path = out / MANIFEST
-    if not out.is_dir():
-        raise OutputError(f"{out}: no such build folder")
-    if not path.is_file():
-        raise OutputError(f"{out}: no {MANIFEST}: the build is missing or did not complete")
-    try:
-        manifest = json.loads(path.read_bytes())
-    except (OSError, ValueError, RecursionError) as exc:
-        raise OutputError(f"{path}: not valid JSON ({exc})") from None
-    _check_shape(manifest, path)
-    return manifest
-
-
-def policy_facts(manifest: dict[str, Any], policy: str) -> dict[str, Any]:
-    """A built policy's facts (display name, rescored, round columns, ...: see
-    :mod:`relabel.registry`): the manifest's, or for a build made before manifests recorded
-    them, the registry's entry of the policy's kind. An unknown kind has no flags set."""
-    entry = manifest["policies"].get(policy) or {}
-    facts = entry.get("facts") if isinstance(entry, dict) else None
-    if isinstance(facts, dict):
-        return facts
-    from relabel.registry import REGISTRY
-
-    kind = entry.get("kind", policy) if isinstance(entry, dict) else policy
-    known = REGISTRY.get(str(kind))
-    if known is not None:
-        return known.facts()
-    return {"name": str(kind), "reads_oracle": False, "rescored": False, "round_columns": [],
-            "round_input": None, "needs_model": False, "objective": None}
+    return contract.read_manifest(out).dump()
 
 
 # --- file identity -----------------------------------------------------------------------------
@@ -261,8 +116,6 @@ def policy_files(manifest: dict[str, Any], policy: str) -> list[str]:
 
     (Oracle files are diagnostics that a rescore reads only when present.)
     """
-    from relabel.layout import shard_paths
-
     entry = manifest["policies"][policy]
     return [entry["files"]["parquet"][t] for t in manifest["tasks"]] + shard_paths(manifest)
 
@@ -288,7 +141,7 @@ def _check_schema(out: Path, rel: str, manifest: dict[str, Any]) -> None:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from relabel.layout import LABEL_COLUMNS, shard_paths
+    from relabel.layout import LABEL_COLUMNS
 
     path = out / rel
     try:
@@ -357,8 +210,6 @@ def verify_build_files(out: str | Path, policy: str, manifest: dict[str, Any] | 
 def damaged_files(out: str | Path, manifest: dict[str, Any], full: bool = True) -> list[str]:
     """Check of every recorded file (present, recorded size, and with ``full`` its content hash):
     one line per problem."""
-    from relabel.layout import shard_paths
-
     out = Path(out)
     known = manifest.get("file_identity") or {}
     rels = list(dict.fromkeys(r for p in manifest["policies"] for r in policy_files(manifest, p)))
@@ -404,20 +255,14 @@ def check_round(folder: Path, manifest: dict[str, Any], k: int) -> None:
         )
 
 
-def check_round_records(records: list[Any], manifest: dict[str, Any], where: Path) -> None:
-    """Refuse round records (the manifest's or a run's ``rounds.json``) that are not records, or
-    were made for another build."""
+def check_round_records(records: list[RoundRecord], manifest: dict[str, Any], where: Path) -> None:
+    """Refuse round records (the manifest's or a run's ``rounds.json``) made for another build."""
     ours = manifest["build_id"]
     for r in records:
-        k = r.get("round") if isinstance(r, dict) else None
-        tasks = r.get("tasks", {}) if isinstance(r, dict) else None
-        if isinstance(k, bool) or not isinstance(k, int) or k < 1 or not isinstance(tasks, dict) \
-                or not all(isinstance(s, dict) for s in tasks.values()):
-            raise OutputError(f"{where}: not a list of round records (each with a round >= 1 and task summaries)")
-        if r.get("build_id") != ours:
+        if r.build_id != ours:
             raise OutputError(
-                f"{where}: round {r['round']} was made for another build (build "
-                f"{r.get('build_id') or 'unknown'}, this build is {ours}): rescore again"
+                f"{where}: round {r.round} was made for another build (build "
+                f"{r.build_id or 'unknown'}, this build is {ours}): rescore again"
             )
 
 
@@ -430,39 +275,39 @@ def round_file_identity(folder: Path, manifest: dict[str, Any], policy: str) -> 
                                 "task_sha256": known[files[task]]["sha256"]} for task in manifest["tasks"]}
 
 
-def round_problem(folder: Path, record: dict[str, Any], manifest: dict[str, Any], policy: str,
+def round_problem(folder: Path, record: RoundRecord, manifest: dict[str, Any], policy: str,
                   full: bool = True) -> str | None:
     """What is wrong with a recorded round's files, or None: the build's checks of
     :func:`check_file` on each task's round file, plus the rows and content of the task file it
     scored (a round of a rebuilt, edited or other task's file is refused)."""
-    k = record["round"]
-    if record.get("build_id") != manifest["build_id"]:
+    k = record.round
+    if record.build_id != manifest["build_id"]:
         return f"{folder}: round {k} was made for another build; rescore again"
-    idents = record.get("file_identity")
-    if not isinstance(idents, dict):
-        return (f"{folder}: the record of round {k} has no file_identity (written before rounds recorded it); "
+    if record.file_identity is None:
+        return (f"{folder}: the record of round {k} has no file_identity (none of its files can be checked); "
                 "rescore again")
     files, known = manifest["policies"][policy]["files"]["parquet"], manifest["file_identity"]
     for task in manifest["tasks"]:
-        rel, ident = f"{task}.parquet", idents.get(f"{task}.parquet")
-        problem = check_file(folder, rel, ident, full, writer=f"rescore round {k}", lister=f"round {k}'s record")
-        if problem or not isinstance(ident, dict):
+        rel, ident = f"{task}.parquet", record.file_identity.get(f"{task}.parquet")
+        problem = check_file(folder, rel, None if ident is None else ident.dump(), full,
+                             writer=f"rescore round {k}", lister=f"round {k}'s record")
+        if problem or ident is None:
             return f"{problem}; rescore again"
         scored = known[files[task]]
-        if ident.get("task_sha256") != scored.get("sha256"):
+        if ident.task_sha256 != scored["sha256"]:
             return f"{folder / rel}: round {k} was scored on another {files[task]} (other rows or order); rescore again"
-        if ident.get("rows") != scored.get("rows"):
-            return (f"{folder / rel}: round {k} has {ident.get('rows')} rows, {files[task]} has "
+        if ident.rows != scored.get("rows"):
+            return (f"{folder / rel}: round {k} has {ident.rows} rows, {files[task]} has "
                     f"{scored.get('rows')}; rescore again")
     return None
 
 
-def verify_round(folder: Path, record: dict[str, Any], manifest: dict[str, Any], policy: str) -> None:
+def verify_round(folder: Path, record: RoundRecord, manifest: dict[str, Any], policy: str) -> None:
     """:func:`round_problem` (content hashes included) and ``round.json``, as an OutputError."""
     problem = round_problem(folder, record, manifest, policy)
     if problem:
         raise OutputError(problem)
-    check_round(folder, manifest, record["round"])
+    check_round(folder, manifest, record.round)
 
 
 class TaskSums:

@@ -16,7 +16,6 @@ An interrupted rescore leaves earlier rounds as they were.
 from __future__ import annotations
 
 import contextlib
-import json
 import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -27,7 +26,33 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from relabel.contract import (
+    MANIFEST,
+    ROUNDS_FILE,
+    RoundRecord,
+    newest_round,
+    parse_rounds,
+    policy_facts,
+    read_rounds_file,
+    sharing_params,
+    write_manifest,
+    write_rounds_file,
+)
 from relabel.errors import OutputError
+from relabel.manifest import (
+    ROUND_FILE,
+    build_lock,
+    check_round_records,
+    make_folder,
+    read_manifest,
+    round_file_identity,
+    round_identity,
+    round_problem,
+    verify_build_files,
+    verify_round,
+    write_json,
+)
+from relabel.policies import Conservative, PolicyModel
 from relabel.qvalues import QFunction, critic_q_values, file_q_values
 from relabel.scoring import (
     SCORE_BATCH,
@@ -40,40 +65,45 @@ from relabel.scoring import (
 from relabel.writers import publish, remove_stale_temps, temp_name
 from relabel.writers.parquet import write_parquet
 
-ROUNDS_FILE = "rounds.json"
+__all__ = ["ROUNDS_FILE"]
 
 
 def round_dir(out: Path, policy: str, k: int, rounds_dir: Path | None = None) -> Path:
     return (rounds_dir or out / policy / "rounds") / str(k)
 
 
-def read_rounds(out: Path, policy: str, rounds_dir: Path | None = None,
-                manifest: dict[str, Any] | None = None) -> list[dict[str, Any]]:
-    """Round records: the manifest's, or those of a run's own rounds folder.
+def round_records(out: Path, policy: str, rounds_dir: Path | None = None,
+                  manifest: dict[str, Any] | None = None) -> list[RoundRecord]:
+    """Round records: the manifest's, or those of a run's own rounds folder (``rounds.json``).
 
     Raises:
-        OutputError: a run's records were made for another build of ``out`` (it was rebuilt).
+        OutputError: records that are not round records, or were made for another build of
+            ``out`` (it was rebuilt).
     """
-    from relabel.manifest import check_round_records, read_manifest
-
     manifest = manifest if manifest is not None else read_manifest(out)
     if policy not in manifest["policies"]:
         raise OutputError(f"{out}: policy {policy!r} was not built (built: {list(manifest['policies'])})")
     if rounds_dir is None:
-        records = list(manifest["policies"][policy].get("rounds") or [])
-        check_round_records(records, manifest, out / "manifest.json")
-        return records
-    path = rounds_dir / ROUNDS_FILE
-    if not path.exists():
-        return []
-    try:
-        records = json.loads(path.read_text())
-    except (OSError, ValueError) as exc:
-        raise OutputError(f"{path}: not valid JSON ({exc})") from None
-    if not isinstance(records, list):
-        raise OutputError(f"{path}: not a list of round records")
-    check_round_records(records, manifest, path)
+        where = out / MANIFEST
+        records = parse_rounds(manifest["policies"][policy].get("rounds", []), where)
+    else:
+        where = rounds_dir / ROUNDS_FILE
+        records = read_rounds_file(rounds_dir)
+    check_round_records(records, manifest, where)
     return records
+
+
+def read_rounds(out: Path, policy: str, rounds_dir: Path | None = None,
+                manifest: dict[str, Any] | None = None) -> list[dict[str, Any]]:
+    """:func:`round_records` as the JSON dicts they are."""
+    return [r.dump() for r in round_records(out, policy, rounds_dir, manifest)]
+
+
+def latest_round(out: Path, policy: str, rounds_dir: Path | None = None,
+                 manifest: dict[str, Any] | None = None) -> int:
+    """The newest recorded round (0: none, the build's own weights). A folder without a record
+    is no round."""
+    return newest_round(round_records(out, policy, rounds_dir, manifest))
 
 
 def find_round(out: Path, policy: str, k: int, rounds_dir: Path | None = None,
@@ -84,60 +114,48 @@ def find_round(out: Path, policy: str, k: int, rounds_dir: Path | None = None,
         OutputError: no record of round ``k`` (a folder without one is not a round), or a round
             file that is missing, changed, or made for other rows (see :func:`relabel.manifest.round_problem`).
     """
-    from relabel.manifest import read_manifest, verify_round
-
     manifest = manifest if manifest is not None else read_manifest(out)
-    records = {r["round"]: r for r in read_rounds(out, policy, rounds_dir, manifest)}
+    records = {r.round: r for r in round_records(out, policy, rounds_dir, manifest)}
     if k not in records:
         raise OutputError(f"{policy}: no weights round {k} (rounds: {sorted(records) or 'none'})")
     folder = round_dir(out, policy, k, rounds_dir)
     verify_round(folder, records[k], manifest, policy)
-    return folder, records[k]
+    return folder, records[k].dump()
 
 
 def commit_round(out: Path, manifest: dict[str, Any], policy: str, record: dict[str, Any],
                  rounds_dir: Path | None = None) -> dict[str, Any]:
     """Make round ``record["round"]``, whose files are in place, visible: record the identity of
     its files and write the records atomically (the manifest, or a run's ``rounds.json``)."""
-    from relabel.manifest import round_file_identity
-
     k = record["round"]
-    record = {**record, "file_identity": round_file_identity(round_dir(out, policy, k, rounds_dir), manifest, policy)}
-    records = [r for r in read_rounds(out, policy, rounds_dir, manifest) if r["round"] != k]
-    _record_rounds(out, manifest, policy, sorted([*records, record], key=lambda r: r["round"]), rounds_dir)
-    return record
+    made = RoundRecord.model_validate(
+        {**record, "file_identity": round_file_identity(round_dir(out, policy, k, rounds_dir), manifest, policy)})
+    records = [r for r in round_records(out, policy, rounds_dir, manifest) if r.round != k]
+    _record_rounds(out, manifest, policy, sorted([*records, made], key=lambda r: r.round), rounds_dir)
+    return made.dump()
 
 
 def damaged_rounds(out: Path, manifest: dict[str, Any], full: bool = True, rounds_dir: Path | None = None,
                    policy: str | None = None) -> list[str]:
     """One line per recorded round whose files differ from its record: every policy's build rounds,
     or with ``rounds_dir`` those of ``policy`` in a run's folder (``full``: content hashes too)."""
-    from relabel.manifest import round_problem
-
     chosen = list(manifest["policies"]) if rounds_dir is None else [p for p in manifest["policies"] if p == policy]
     problems = []
     for kind in chosen:
-        for r in read_rounds(out, kind, rounds_dir, manifest):
-            problems.append(round_problem(round_dir(out, kind, r["round"], rounds_dir), r, manifest, kind, full))
+        for r in round_records(out, kind, rounds_dir, manifest):
+            problems.append(round_problem(round_dir(out, kind, r.round, rounds_dir), r, manifest, kind, full))
     return [p for p in problems if p]
 
 
-def remove_orphan_rounds(root: Path, records: list[dict[str, Any]]) -> list[Path]:
+def remove_orphan_rounds(root: Path, records: list[RoundRecord]) -> list[Path]:
     """Remove round folders under ``root`` that no record lists (a rescore stopped between
     writing the files and the record); returns what was removed."""
-    recorded = {str(r["round"]) for r in records}
+    recorded = {str(r.round) for r in records}
     orphans = [p for p in root.iterdir() if p.is_dir() and p.name.isdigit() and p.name not in recorded] \
         if root.is_dir() else []
     for p in orphans:
         shutil.rmtree(p)
     return orphans
-
-
-def _policy_params(manifest: dict[str, Any], policy: str) -> dict[str, Any]:
-    for p in manifest["spec"]["sharing"]:
-        if p["kind"] == policy:
-            return p
-    raise OutputError(f"spec in the manifest has no sharing entry {policy!r}")
 
 
 def _check_critic(critic: Any, manifest: dict[str, Any], path: str | Path) -> None:
@@ -179,29 +197,28 @@ def rescore_policy(
     ``rounds_dir`` (a training run's own folder, so runs with different critics never share
     weights), to ``rounds_dir/<k>`` and listed in ``rounds_dir/rounds.json``.
     """
-    from relabel.manifest import build_lock, read_manifest, verify_build_files
-
     manifest = read_manifest(out)
     if policy not in manifest["policies"]:
         raise OutputError(f"{out}: policy {policy!r} was not built (built: {list(manifest['policies'])})")
-    from relabel.manifest import policy_facts
-
-    if not policy_facts(manifest, policy)["rescored"]:
-        rescored = [p for p in manifest["policies"] if policy_facts(manifest, p)["rescored"]]
+    facts = policy_facts(manifest, policy)
+    if not facts.rescored:
+        rescored = [p for p in manifest["policies"] if policy_facts(manifest, p).rescored]
         raise OutputError(f"policy {policy!r} is not rescored (rescored policies of this build: "
                           f"{', '.join(rescored) or 'none'})")
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
         raise OutputError(f"--steps {steps}: expected an integer >= 1 (training steps since the previous round)")
-    params = _policy_params(manifest, policy)
+    params = sharing_params(manifest, policy)
+    if params is None:
+        raise OutputError(f"{out / MANIFEST}: the spec has no sharing entry {policy!r}; rebuild the folder")
     scorer: Callable[[_Round], Scorer]
-    if policy_facts(manifest, policy)["round_input"] == "actions":  # VICE: rewards from a policy's actions
+    if facts.round_input == "actions":  # VICE: rewards from a policy's actions
         from relabel.learned import vice_scorer
 
         if actions is None or critic_path is not None or q_values is not None:
             raise OutputError(f"rescore --policy {policy}: give --actions (the policy's actions on the rows), "
                               "not --critic or --q-values")
         origin = {"critic": None, "critic_step": critic_step, "actions": str(actions)}
-        scorer = lambda job: vice_scorer(job.out, job.policy, job.params, Path(actions), job.k)  # noqa: E731
+        scorer = lambda job: vice_scorer(job.out, job.policy, job.params, Path(actions), job.k)  # type: ignore[arg-type]  # noqa: E731
     else:
         if actions is not None:
             raise OutputError(f"rescore --policy {policy}: --actions is for policies rescored from actions (vice)")
@@ -213,9 +230,9 @@ def rescore_policy(
     with build_lock(out) if rounds_dir is None else contextlib.nullcontext():
         manifest = read_manifest(out)
         verify_build_files(out, policy, manifest)
-        records = read_rounds(out, policy, rounds_dir, manifest)
+        records = round_records(out, policy, rounds_dir, manifest)
         k = _next_round(records, round)
-        previous = {r["round"]: r for r in records}.get(k - 1)
+        previous = {r.round: r for r in records}.get(k - 1)
         if previous is not None:  # its tau running average carries on into this round
             find_round(out, policy, k - 1, rounds_dir, manifest)
         final = round_dir(out, policy, k, rounds_dir)
@@ -226,20 +243,20 @@ def rescore_policy(
         try:
             record = commit_round(out, manifest, policy, record, rounds_dir)
         except BaseException:
-            if k not in {r["round"] for r in records}:  # a new round without its record is no round
+            if k not in {r.round for r in records}:  # a new round without its record is no round
                 shutil.rmtree(final, ignore_errors=True)
             raise
     return record
 
 
-def _next_round(records: list[dict[str, Any]], asked: int | None) -> int:
+def _next_round(records: list[RoundRecord], asked: int | None) -> int:
     """The round to write: ``asked`` (an existing round again, or the next one), default the next."""
-    last = max((r["round"] for r in records), default=0)
+    last = newest_round(records)
     k = asked if asked is not None else last + 1
     if k < 1:
         raise OutputError(f"--round {k}: rounds start at 1 (round 0 is the build itself)")
     if k > last + 1:
-        done = sorted(r["round"] for r in records) or "none"
+        done = sorted(r.round for r in records) or "none"
         raise OutputError(f"--round {k}: the next round is {last + 1} (rounds: {done}); rounds are written in order")
     return k
 
@@ -250,8 +267,8 @@ class _Round:
     manifest: dict[str, Any]
     policy: str
     k: int
-    params: dict[str, Any]
-    previous: dict[str, Any] | None
+    params: PolicyModel
+    previous: RoundRecord | None
     steps: int
 
 
@@ -262,9 +279,7 @@ Scorer = Callable[[int, str, Path, Callable[[int], None] | None], tuple[dict[str
 def _conservative_scorer(job: _Round, q_of: QFunction) -> Scorer:
     """CUDS/CDS: critic weights of every row (a round file of weight, weight_scored, q, delta)."""
     params = job.params
-    if "tau_floor" not in params:
-        raise OutputError(f"{job.out / 'manifest.json'}: sharing {job.policy!r}: built with an absolute "
-                          "tau_min/tau_max (before tau followed the critic's value scale); rebuild it to rescore")
+    assert isinstance(params, Conservative)  # the policies rescored from Q-values (cds, cuds)
 
     def score(i: int, name: str, path: Path, advance: Callable[[int], None] | None
               ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
@@ -273,8 +288,8 @@ def _conservative_scorer(job: _Round, q_of: QFunction) -> Scorer:
         check_q_finite(q, name, str(path))
         prev_ema = _previous_tau(job, name)
         w = conservative_weights(
-            q, shared, params["percentile"], TauState(prev_ema), params["tau_floor"],
-            params["tau_ceiling"], params["tau_decay"], job.steps,
+            q, shared, params.percentile, TauState(prev_ema), params.tau_floor,
+            params.tau_ceiling, params.tau_decay, job.steps,
         )
         columns = {"weight": w.weight, "weight_scored": w.weight_scored, "q": w.q, "delta": w.delta}
         return columns, weight_summary(w, shared, read_oracle(job.out, job.policy, name))
@@ -286,11 +301,12 @@ def _previous_tau(job: _Round, name: str) -> float | None:
     """The tau running average round k-1 ended with for task ``name`` (None: this is round 1)."""
     if job.previous is None:
         return None
-    ema = job.previous["tasks"].get(name, {}).get("tau_ema")
-    if isinstance(ema, bool) or not isinstance(ema, int | float) or not np.isfinite(ema):
+    ema = job.previous.tau_ema(name)
+    if ema is None:
         raise OutputError(f"round {job.k - 1}'s record has no tau running average for task {name!r} "
-                          f"(tau_ema {ema!r}); rescore round {job.k - 1} again")
-    return float(ema)
+                          f"(tau_ema {job.previous.tasks.get(name, {}).get('tau_ema')!r}); "
+                          f"rescore round {job.k - 1} again")
+    return ema
 
 
 def read_oracle(out: Path, policy: str, task: str) -> np.ndarray | None:
@@ -302,8 +318,6 @@ def read_oracle(out: Path, policy: str, task: str) -> np.ndarray | None:
 def _write_round(job: _Round, final: Path, score: Scorer,
                  progress: Callable[[str, int], Callable[[int], None]] | None) -> dict[str, Any]:
     """Score every task into a temp folder, then rename it onto ``final``; per-task summaries."""
-    from relabel.manifest import ROUND_FILE, make_folder, round_identity, write_json
-
     make_folder(final.parent, "rounds folder")
     remove_stale_temps(final.parent)
     tmp = temp_name(final)
@@ -324,15 +338,13 @@ def _write_round(job: _Round, final: Path, score: Scorer,
     return tasks
 
 
-def _record_rounds(out: Path, manifest: dict[str, Any], policy: str, records: list[dict[str, Any]],
+def _record_rounds(out: Path, manifest: dict[str, Any], policy: str, records: list[RoundRecord],
                    rounds_dir: Path | None) -> None:
-    from relabel.manifest import MANIFEST, write_json
-
     if rounds_dir is None:
-        manifest["policies"][policy]["rounds"] = records
-        write_json(out / MANIFEST, manifest)
+        manifest["policies"][policy]["rounds"] = [r.dump() for r in records]
+        write_manifest(out, manifest)
     else:
-        write_json(rounds_dir / ROUNDS_FILE, records)
+        write_rounds_file(rounds_dir, records)
 
 
 def _q_source(manifest: dict[str, Any], critic_path: str | Path | None, q_values: str | Path | None,
@@ -352,8 +364,6 @@ def _q_source(manifest: dict[str, Any], critic_path: str | Path | None, q_values
 def read_round_weights(out: Path, policy: str, task: str, k: int,
                        rounds_dir: Path | None = None) -> np.ndarray:
     """(m,) float32 weights of round k (round 0: the build's own ``weight`` column)."""
-    from relabel.manifest import read_manifest
-
     if k == 0:  # the task's file (copies) or label table (views) as the manifest names it
         rel = read_manifest(out)["policies"][policy]["files"]["parquet"].get(task, f"{policy}/{task}.parquet")
         return pq.read_table(out / rel, columns=["weight"]).column(0).to_numpy()

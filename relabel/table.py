@@ -18,8 +18,6 @@ from dataclasses import dataclass
 import numpy as np
 import pyarrow as pa
 
-FORMAT_VERSION = 1
-
 
 def vector_type(dim: int) -> pa.DataType:
     return pa.list_(pa.float32(), dim)
@@ -35,18 +33,6 @@ def _step_fields(obs_dim: int, act_dim: int) -> list[pa.Field]:
         pa.field("terminal", pa.bool_()),
         pa.field("timeout", pa.bool_()),
     ]
-
-
-def transitions_schema(obs_dim: int, act_dim: int, n_tasks: int | None = None) -> pa.Schema:
-    """Schema of the source transitions table; ``n_tasks`` adds the oracle column."""
-    fields = _step_fields(obs_dim, act_dim) + [
-        pa.field("episode", pa.int64()),
-        pa.field("step", pa.int32()),
-        pa.field("task", pa.int16()),
-    ]
-    if n_tasks is not None:
-        fields.append(pa.field("oracle_reward", vector_type(n_tasks)))
-    return pa.schema(fields)
 
 
 def effective_schema(obs_dim: int, act_dim: int) -> pa.Schema:
@@ -101,40 +87,6 @@ class Columns:
     timeouts: np.ndarray  # (n,) bool
     episodes: np.ndarray  # (n,) int64
     steps: np.ndarray  # (n,) int32
-
-
-def make_table(cols: Columns, tasks: np.ndarray, oracle: np.ndarray | None = None) -> pa.Table:
-    """Assemble the transitions table; ``tasks`` (n,) int16, ``oracle`` (n, n_tasks) float32."""
-    obs_dim, act_dim = cols.obs.shape[1], cols.actions.shape[1]
-    arrays = [
-        vectors(cols.obs),
-        vectors(cols.actions),
-        vectors(cols.next_obs),
-        pa.array(cols.rewards.astype(np.float32, copy=False)),
-        pa.array(cols.terminals.astype(bool, copy=False)),
-        pa.array(cols.timeouts.astype(bool, copy=False)),
-        pa.array(cols.episodes.astype(np.int64, copy=False)),
-        pa.array(cols.steps.astype(np.int32, copy=False)),
-        pa.array(tasks.astype(np.int16, copy=False)),
-    ]
-    n_tasks = None
-    if oracle is not None:
-        n_tasks = oracle.shape[1]
-        arrays.append(vectors(oracle))
-    return pa.Table.from_arrays(arrays, schema=transitions_schema(obs_dim, act_dim, n_tasks))
-
-
-def column(table: pa.Table, name: str) -> np.ndarray:
-    """A scalar column as numpy (bool columns come back as bool arrays)."""
-    return table.column(name).to_numpy()
-
-
-def episode_ends(episodes: np.ndarray) -> np.ndarray:
-    """(n,) bool: True on the last row of every episode run."""
-    ends = np.ones(len(episodes), dtype=bool)
-    if len(episodes) > 1:
-        ends[:-1] = episodes[1:] != episodes[:-1]
-    return ends
 
 
 def segment_ends(rows: np.ndarray, episodes: np.ndarray) -> np.ndarray:

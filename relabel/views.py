@@ -17,11 +17,12 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from relabel.contract import newest_round, policy_facts
 from relabel.errors import OutputError
 from relabel.layout import read_task_table, task_batches
 from relabel.manifest import read_manifest
 from relabel.resample import resample_rng, resample_table, table_batches
-from relabel.rounds import read_round_weights, read_rounds
+from relabel.rounds import read_round_weights, round_records
 
 WEIGHT_MODES = ("column", "resample")
 BATCH_ROWS = 262144
@@ -57,13 +58,12 @@ class ExportWeights:
 
     def round_of(self, out: Path, policy: str) -> int:
         """The round whose weights ``policy``'s export carries."""
-        from relabel.manifest import policy_facts, read_manifest
-
-        if "weight" not in policy_facts(read_manifest(out), policy)["round_columns"]:
+        if "weight" not in policy_facts(read_manifest(out), policy).round_columns:
             return 0
-        available = [int(r["round"]) for r in read_rounds(out, policy, self.rounds_dir)]
+        records = round_records(out, policy, self.rounds_dir)
+        available = [r.round for r in records]
         if self.round is None:
-            return max(available, default=0)
+            return newest_round(records)
         if self.round != 0 and self.round not in available:
             raise OutputError(f"{policy}: no weights round {self.round} (rounds: {available or 'none'})")
         return self.round

@@ -1,8 +1,8 @@
 """Effective datasets written by ``relabel build``, and the stratified batch sampler.
 
-Reads ``OUT/manifest.json`` and ``OUT/<policy>/<task>.parquet`` with pyarrow alone (no
-``relabel`` import). All tasks' rows live in one set of tensors, task after task, own rows
-before shared rows inside a task::
+Reads ``OUT/manifest.json`` through the build contract (:mod:`relabel.contract`), the task
+files with pyarrow, and the rounds through their records (:mod:`relabel.rounds`). All tasks'
+rows live in one set of tensors, task after task, own rows before shared rows inside a task::
 
     row index:  0 ........ own_0-1 | own_0 ... own_0+sh_0-1 | own_0+sh_0 ......
     content:    task 0 own rows    | task 0 shared rows     | task 1 own rows ...
@@ -24,10 +24,14 @@ import pyarrow.parquet as pq
 import torch
 from torch import Tensor
 
+from relabel import contract
+from relabel.errors import RelabelError
+from relabel.manifest import verify_build_files
+from relabel.rounds import find_round, round_dir, weights_problem
+from relabel.rounds import latest_round as newest_recorded_round
 from train.config import TrainError
 from train.losses import Batch
 
-MANIFEST_VERSION = 1
 COLUMNS = ("obs", "action", "next_obs", "reward", "terminal", "weight", "shared")
 
 
@@ -76,44 +80,24 @@ def read_manifest(out_dir: str | Path) -> dict[str, Any]:
         DataError: missing (an incomplete build), unreadable, of another format version, or
             lacking a field the readers rely on (relabel's own manifest check).
     """
-    from relabel.errors import RelabelError
-    from relabel.manifest import read_manifest as read_build_manifest
-
-    path = Path(out_dir) / "manifest.json"
+    path = Path(out_dir) / contract.MANIFEST
     if not path.is_file():
         raise DataError(f"{path}: not found (not a complete `relabel build` output)")
-    try:
-        return read_build_manifest(out_dir)
-    except RelabelError as err:
-        raise DataError(str(err)) from None
+    return _relabel_check(contract.read_manifest, out_dir).dump()  # type: ignore[no-any-return]
 
 
 def own_weight_probability(configured: float | None, manifest: dict[str, Any], policy: str) -> float:
     """The trainer's ``weight_own_prob``, or, when unset, the spec's for this policy (else 0)."""
     if configured is not None:
         return float(configured)
-    for entry in manifest.get("spec", {}).get("sharing", []):
-        if entry.get("kind") == policy:
-            return float(entry.get("weight_own_prob", 0.0) or 0.0)
-    return 0.0
+    params = contract.sharing_params(manifest, policy)
+    return float(getattr(params, "weight_own_prob", 0.0))
 
 
-def round_dir(out_dir: str | Path, policy: str, round_index: int, root: Path | None = None) -> Path:
-    """Folder of the weights of round ``round_index`` (>= 1) of a policy.
-
-    ``root`` is a run's own rounds folder (each CUDS run rescoring with its own critic);
-    by default rounds live in the build, ``OUT/<policy>/rounds``.
-    """
-    return (root or Path(out_dir) / policy / "rounds") / str(round_index)
-
-
-def latest_round(out_dir: str | Path, policy: str, tasks: list[str], root: Path | None = None) -> int:
-    """Highest recorded round (the build's records, or the run's ``rounds.json`` under ``root``);
-    0 when there is none. A round folder without a record is not a round (see relabel.rounds)."""
-    from relabel.rounds import read_rounds
-
-    records = _relabel_check(read_rounds, Path(out_dir), policy, root)
-    return max((int(r["round"]) for r in records), default=0)
+def latest_round(out_dir: str | Path, policy: str, root: Path | None = None) -> int:
+    """The newest recorded round (the build's records, or the run's ``rounds.json`` under
+    ``root``); 0 when there is none. A round folder without a record is not a round."""
+    return _relabel_check(newest_recorded_round, Path(out_dir), policy, root)  # type: ignore[no-any-return]
 
 
 def load_dataset(
@@ -138,7 +122,7 @@ def load_dataset(
         known = ", ".join(sorted(manifest["policies"]))
         raise DataError(f"{out_dir / 'manifest.json'}: no policy {policy!r} (has: {known})")
     files = manifest["policies"][policy].get("files", {}).get("parquet", {})
-    _relabel_check(_verify_files, out_dir, policy, manifest)
+    _relabel_check(verify_build_files, out_dir, policy, manifest)
     obs_dim, act_dim = int(manifest["obs_dim"]), int(manifest["act_dim"])
     rels = [files.get(task, f"{policy}/{task}.parquet") for task in tasks]
     store = None
@@ -148,30 +132,20 @@ def load_dataset(
         store, rows = read_views(out_dir, manifest, rels)
     else:
         rows = [_read_task(out_dir / rel, obs_dim, act_dim) for rel in rels]
-    chosen = latest_round(out_dir, policy, tasks, rounds_root) if round is None else round
+    chosen = latest_round(out_dir, policy, rounds_root) if round is None else round
     dataset = Dataset(out_dir, policy, manifest, tasks, obs_dim, act_dim, rows, 0, rounds_root, store=store)
     if chosen:
         apply_round(dataset, chosen)
     return dataset
 
 
-def _verify_files(out_dir: Path, policy: str, manifest: dict[str, Any]) -> None:
-    from relabel.manifest import verify_build_files
-
-    verify_build_files(out_dir, policy, manifest)
-
-
 def _find_round(dataset: Dataset, round_index: int) -> Path:
-    from relabel.rounds import find_round
-
     folder, _ = find_round(dataset.out_dir, dataset.policy, round_index, dataset.rounds_root, dataset.manifest)
     return folder
 
 
 def _relabel_check(check: Any, *args: Any) -> Any:
     """Run a check of relabel's on the build (file identity, round identity) as a DataError."""
-    from relabel.errors import RelabelError
-
     try:
         return check(*args)
     except RelabelError as err:
@@ -186,8 +160,6 @@ def apply_round(dataset: Dataset, round_index: int) -> None:
         DataError: no record of the round, or a round file that differs from what its record says
             (missing, changed, made for another build or other rows: relabel.rounds.find_round).
     """
-    from relabel.rounds import weights_problem
-
     if round_index:
         _relabel_check(_find_round, dataset, round_index)
     for task, rows in zip(dataset.tasks, dataset.rows, strict=True):

@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from relabel.contract import policy_facts
 from train.agent import Agent
 from train.checkpoint import load_checkpoint
 from train.config import ConfigError, TrainConfig, TrainError, load_config, save_config
@@ -144,20 +145,18 @@ def _check_memory(out: Path, config: TrainConfig, n_runs: int) -> None:
 
 def is_rescored(out: str | Path, policy: str) -> bool:
     """Whether the build says ``policy`` is relabelled in rounds during training (its manifest's
-    policy facts; for older builds, those of the policy's kind)."""
-    from relabel.manifest import policy_facts
+    policy facts)."""
     from train.data import read_manifest
 
-    return bool(policy_facts(read_manifest(out), policy)["rescored"])
+    return policy_facts(read_manifest(out), policy).rescored
 
 
 def run_algorithm(out: str | Path, policy: str, config: TrainConfig) -> str:
     """The algorithm a run of ``policy`` trains with: the policy's ``objective`` where its build
     facts name one (``rce``: the data of UDS, the RCE objective), else ``config.algorithm``."""
-    from relabel.manifest import policy_facts
     from train.data import read_manifest
 
-    return policy_facts(read_manifest(out), policy).get("objective") or config.algorithm
+    return policy_facts(read_manifest(out), policy).objective or config.algorithm
 
 
 def _train(out: Path, jobs: list[Job], config: TrainConfig, resume: bool, progress: bool,
@@ -216,7 +215,7 @@ def _make_runs(out: Path, jobs: list[Job], config: TrainConfig, states: list[dic
         rounds_root = RunDir(job.run_dir).rounds if hook else None  # a rescoring run keeps its own rounds
         rows = [replace(r, weights=r.file_weights.copy()) for r in base.rows]
         dataset = replace(base, rows=rows, round=0, rounds_root=rounds_root)
-        chosen = state["round"] if state is not None else latest_round(out, job.policy, dataset.tasks, rounds_root)
+        chosen = state["round"] if state is not None else latest_round(out, job.policy, rounds_root)
         if chosen:
             apply_round(dataset, chosen)
         # every field of a sampler but its generator and weights depends only on rows and config
@@ -269,7 +268,6 @@ def relabel_rescore_hook(out_dir: str | Path, policy: str, run_dir: str | Path) 
     """
     from relabel import api
     from relabel.errors import RelabelError
-    from relabel.manifest import policy_facts
     from train.checkpoint import ACTIONS_FILE
     from train.data import read_manifest
 
@@ -279,7 +277,7 @@ def relabel_rescore_hook(out_dir: str | Path, policy: str, run_dir: str | Path) 
     except RelabelError as exc:
         raise TrainError(str(exc)) from None
     last = {"step": int(rounds[-1].get("critic_step") or 0) if rounds else 0}
-    from_actions = policy_facts(read_manifest(out_dir), policy).get("round_input") == "actions"
+    from_actions = policy_facts(read_manifest(out_dir), policy).round_input == "actions"
 
     def hook(step: int, critic_dir: Path) -> None:
         try:

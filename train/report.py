@@ -81,7 +81,7 @@ def run_score(run_dir: Path, tasks: Sequence[str], steps: int) -> dict[str, Any]
 def collect(out: Path, runs: Sequence[RunRef], steps: int) -> dict[str, Any]:
     """Aggregate finished runs' scores (:func:`run_score`) into per-policy means and intervals."""
     from relabel import api
-    from relabel.manifest import policy_facts
+    from relabel.contract import policy_facts
 
     manifest = api.read_manifest(out)
     tasks = list(manifest["tasks"])
@@ -96,14 +96,14 @@ def collect(out: Path, runs: Sequence[RunRef], steps: int) -> dict[str, Any]:
                               "score": f"mean of the last {SCORE_EVALUATIONS} evaluations", "policies": {}}
     for policy in dict.fromkeys(r.policy for r in runs):
         evals = by_policy.get(policy, [])
-        entry: dict[str, Any] = {"name": policy_facts(manifest, policy)["name"], "seeds": [e["seed"] for e in evals],
+        entry: dict[str, Any] = {"name": policy_facts(manifest, policy).name, "seeds": [e["seed"] for e in evals],
                                  "tasks": {}}
         for task in tasks:
             entry["tasks"][task] = _stat([e["success"][task] for e in evals])
         entry["average"] = _stat([e["average"] for e in evals])
         entry["best"] = _stat([e["best"] for e in evals])
         entry["gap"] = _stat([e["gap"] for e in evals])
-        weighted = policy in manifest["policies"] and "weight" in policy_facts(manifest, policy)["round_columns"]
+        weighted = policy in manifest["policies"] and "weight" in policy_facts(manifest, policy).round_columns
         rounds = _run_rounds(out, policy, evals, runs) if weighted else []
         entry["shared_oracle_success"] = _shared_success(manifest, policy, rounds)
         entry["selection"] = _selection(rounds)

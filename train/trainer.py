@@ -15,6 +15,7 @@ import numpy as np
 import torch
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
+from relabel import contract
 from train.agent import Agent
 from train.checkpoint import ACTIONS_FILE, export_actions, export_critic, save_checkpoint
 from train.config import TrainConfig, TrainError
@@ -175,7 +176,7 @@ class Trainer:
             export_actions(self.model, index, run.sampler, data, run.folder.critic / ACTIONS_FILE)
         assert run.hook is not None
         run.hook(self.step, run.folder.critic)
-        new_round = latest_round(data.out_dir, data.policy, data.tasks, data.rounds_root)
+        new_round = latest_round(data.out_dir, data.policy, data.rounds_root)
         apply_round(data, new_round)
         run.sampler.set_weights(data)
         run.sampler.set_rewards(data)  # a round may rewrite rewards (VICE) as well as weights
@@ -255,9 +256,7 @@ def model_policy(model: Agent, run: int = 0) -> Callable[[np.ndarray, int], np.n
 
 def _round_input(dataset: Dataset) -> str | None:
     """What the build says a round of the dataset's policy is made from (``q`` or ``actions``)."""
-    from relabel.manifest import policy_facts
-
-    return policy_facts(dataset.manifest, dataset.policy).get("round_input")
+    return contract.policy_facts(dataset.manifest, dataset.policy).round_input
 
 
 def evaluation_seed(manifest: dict[str, Any]) -> int:

@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 import pyarrow.parquet as pq
 
-from relabel.layout import is_views, shard_paths
+from relabel.contract import is_views, shard_paths
 from relabel.qvalues import QFunction
 
 

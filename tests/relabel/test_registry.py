@@ -6,7 +6,9 @@ import json
 
 import pytest
 
-from relabel.manifest import policy_facts
+from relabel.api import read_manifest
+from relabel.contract import policy_facts
+from relabel.errors import OutputError
 from relabel.registry import POLICY_KINDS, REGISTRY, policy_kind
 from relabel.spec import parse_spec
 from tests.train.conftest import write_fake_out
@@ -32,17 +34,18 @@ def test_unknown_kind_lists_the_registered_ones():
         policy_kind("nope")
 
 
-def test_policy_facts_prefer_the_manifest_then_the_kind(tmp_path):
-    manifest = json.loads((write_fake_out(tmp_path / "out") / "manifest.json").read_text())
-    # A build older than recorded facts: the kind's registry entry answers.
-    assert policy_facts(manifest, "uds") == REGISTRY["uds"].facts()
-    manifest["policies"]["uds"]["kind"] = "cuds"
-    assert policy_facts(manifest, "uds")["rescored"] is True
-    # Recorded facts win over the kind.
+def test_policy_facts_come_from_the_manifest(tmp_path):
+    out = write_fake_out(tmp_path / "out")
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert policy_facts(manifest, "uds").model_dump() == REGISTRY["uds"].facts()
+    # The recorded facts, not the kind's registry entry, say what the policy is.
     manifest["policies"]["uds"]["facts"] = {**REGISTRY["uds"].facts(), "name": "Mine"}
-    assert policy_facts(manifest, "uds")["name"] == "Mine"
-    manifest["policies"]["odd"] = {"kind": "odd"}
-    assert policy_facts(manifest, "odd")["rescored"] is False
+    assert policy_facts(manifest, "uds").name == "Mine"
+    # A policy without recorded facts is not read at all: rebuild.
+    del manifest["policies"]["uds"]["facts"]
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(OutputError, match=r"manifest.json: policies.uds.facts: missing; rebuild the folder"):
+        read_manifest(out)
 
 
 def test_train_reads_rescored_from_the_build(tmp_path):

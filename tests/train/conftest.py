@@ -10,6 +10,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from relabel.contract import FORMAT_VERSION
+from relabel.registry import REGISTRY
+
 OBS_DIM, ACT_DIM = 3, 2
 # Trainer settings small enough for a test to train in a second (each file sets its steps)
 TINY_TRAINER = dict(
@@ -105,21 +108,25 @@ def write_fake_out(root: Path, sizes: tuple[int, ...] = (60, 40, 30), seed: int 
             }
         policies[policy] = {
             "kind": policy,
+            "facts": REGISTRY[policy].facts(),
             "tasks": stats,
             "files": {"parquet": files, "hdf5": f"{policy}.hdf5"},
             "rounds": [],
         }
     manifest = {
-        "format_version": 1,
+        "format_version": FORMAT_VERSION,
         "tool_version": "0.1.0",
         "spec_hash": "sha256:fake",
         "source_fingerprint": "fake",
         "spec_path": "specs/fake.yaml",
-        "spec": {"name": "fake", "tasks": [{"name": t} for t in tasks]},
+        "spec": {"name": "fake", "tasks": [{"name": t} for t in tasks],
+                 "sharing": [{"kind": "none"}, {"kind": "uds"}]},
         "obs_dim": OBS_DIM,
         "act_dim": ACT_DIM,
         "tasks": tasks,
-        "reward_min": 0.0,
+        "source_rows": sum(sizes),
+        "source_data": {"generated": True, "note": "fake rows of the train tests"},
+        "oracle": False,
         "build_id": f"fake-{seed}",
         "policies": policies,
     }

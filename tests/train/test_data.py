@@ -112,7 +112,7 @@ def test_sampler_rewards_scaled_and_weights(fake_out, make_round):
 
 
 def test_rounds_latest_and_explicit(fake_out, make_round):
-    assert latest_round(fake_out, "uds", read_manifest(fake_out)["tasks"]) == 0
+    assert latest_round(fake_out, "uds") == 0
     w1 = make_round(fake_out, "uds", 1, seed=1)
     w2 = make_round(fake_out, "uds", 2, seed=2)
     (fake_out / "uds" / "rounds" / "3").mkdir()  # a folder without a record: ignored

@@ -15,6 +15,7 @@ import torch
 
 import train
 import train.loop as ensemble
+from relabel.registry import REGISTRY
 from tests.train.conftest import TINY_TRAINER, record_identity, tiny_config
 from train.checkpoint import load_checkpoint
 from train.config import ConfigError, TrainError, load_config
@@ -54,7 +55,7 @@ def add_policy(root: Path, name: str, kind: str, like: str = "uds") -> None:
     manifest = json.loads((root / "manifest.json").read_text())
     shutil.copytree(root / like, root / name)
     entry = copy.deepcopy(manifest["policies"][like])
-    entry["kind"] = kind
+    entry["kind"], entry["facts"] = kind, REGISTRY[kind].facts()
     entry["files"]["parquet"] = {t: f"{name}/{t}.parquet" for t in manifest["tasks"]}
     manifest["policies"][name] = entry
     (root / "manifest.json").write_text(json.dumps(manifest))
