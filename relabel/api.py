@@ -289,7 +289,7 @@ def written_files(out_dir: Path, manifest: dict[str, Any]) -> list[str]:
     return rels + shard_paths(manifest)
 
 
-def write_layout(prep: Prepared, out_dir: Path, manifest: dict[str, Any], engine: Any = None) -> None:
+def write_layout(prep: Prepared, out_dir: Path, manifest: dict[str, Any], engine: Any) -> None:
     """views: the transitions once, before any label table; copies: none (drop a views build's)."""
     if prep.spec.output.layout == "views":
         manifest["layout"] = "views"
@@ -427,7 +427,7 @@ def rescore(out: str | Path, policy: str, critic: str | Path | None = None, *,
     For cds/cuds the Q-values come from a critic artifact (``critic``) or from a file of
     Q-values that any framework wrote (``q_values``, schema in ``docs/CONTRACTS.md``): exactly
     one of the two. For vice, ``actions`` is a ``.npz`` of the current policy's actions on each
-    task's rows (:func:`relabel.learned.read_actions`), and ``critic_step`` the policy's step.
+    task's rows (:func:`relabel.vice.read_actions`), and ``critic_step`` the policy's step.
     See :mod:`relabel.scoring` for the weights and :mod:`relabel.rounds` for the files.
     """
     from relabel.rounds import rescore_policy

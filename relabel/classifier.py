@@ -71,8 +71,7 @@ class Classifier:
         """Write ``stem.pt`` and ``stem.json`` (temp names, then renamed)."""
         import torch
 
-        from relabel.manifest import make_folder, write_json
-        from relabel.writers import publish, temp_name
+        from relabel.writers import make_folder, publish, temp_name, write_json
 
         make_folder(stem.parent, "classifier folder")
         pt, meta = stem.with_suffix(".pt"), stem.with_suffix(".json")

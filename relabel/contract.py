@@ -31,7 +31,7 @@ from pydantic import (
 
 from relabel.errors import OutputError
 from relabel.registry import PolicyModel, PolicyParams, policy_kind
-from relabel.writers import write_bytes
+from relabel.writers import write_json
 
 FORMAT_VERSION = 2
 MANIFEST = "manifest.json"
@@ -313,11 +313,6 @@ def read_manifest(out: str | Path) -> Manifest:
     except (OSError, ValueError, RecursionError) as exc:
         raise OutputError(f"{path}: not valid JSON ({exc})") from None
     return parse_manifest(data, path)
-
-
-def write_json(path: Path, obj: Any) -> None:
-    """Write JSON atomically: temp name, fsync, rename."""
-    write_bytes(path, (json.dumps(obj, indent=2) + "\n").encode())
 
 
 def write_manifest(out: Path, manifest: dict[str, Any] | Manifest) -> dict[str, Any]:

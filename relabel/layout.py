@@ -62,15 +62,13 @@ def transitions_schema(obs_dim: int, act_dim: int) -> pa.Schema:
 # --- writing -----------------------------------------------------------------------------------
 
 
-def write_transitions(out: Path, cols: Columns, shard_rows: int | None = None, engine: Any = None) -> dict[str, Any]:
+def write_transitions(out: Path, cols: Columns, shard_rows: int | None, engine: Any) -> dict[str, Any]:
     """Write the source transitions once as shards, into a temp folder renamed when complete.
 
-    Each shard is one unit of work of ``engine`` (:class:`relabel.engines.Engine`, default
-    local: one after another). Returns the manifest's ``transitions`` entry:
+    Each shard is one unit of work of ``engine`` (:class:`relabel.engines.Engine`; the local one
+    writes them one after another). Returns the manifest's ``transitions`` entry:
     ``{dir, shard_rows, rows, shards}``.
     """
-    from relabel.engines import Engine
-
     shard_rows = shard_rows or SHARD_ROWS
     final = out / TRANSITIONS_DIR
     tmp = temp_name(final)
@@ -79,7 +77,7 @@ def write_transitions(out: Path, cols: Columns, shard_rows: int | None = None, e
     shards = [(tmp / f"part-{k:05d}.parquet", start, min(n, start + shard_rows), ROW_GROUP_ROWS)
               for k, start in enumerate(range(0, max(n, 1), shard_rows))]
     try:
-        (engine or Engine()).map(write_shard, cols, shards)
+        engine.map(write_shard, cols, shards)
         publish(tmp, final)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -227,6 +225,13 @@ def read_task_table(out: Path, manifest: dict[str, Any], rel: str) -> pa.Table:
     batches = list(task_batches(out, manifest, rel))
     schema = effective_schema(manifest["obs_dim"], manifest["act_dim"])
     return pa.Table.from_batches(batches, schema=batches[0].schema if batches else schema)
+
+
+def read_oracle(out: Path, policy: str, task: str) -> np.ndarray | None:
+    """(m,) true reward of each row of a rescored policy's task file
+    (``OUT/<policy>/oracle/<task>.parquet``), where the build wrote it."""
+    path = out / policy / "oracle" / f"{task}.parquet"
+    return pq.read_table(path).column(0).to_numpy() if path.exists() else None
 
 
 def file_batches(path: Path, columns: Sequence[str], batch_rows: int = BATCH_ROWS) -> Iterator[pa.RecordBatch]:

@@ -30,10 +30,12 @@ from typing import Any
 import numpy as np
 
 from relabel import contract
-from relabel.contract import FORMAT_VERSION, MANIFEST, RoundRecord, shard_paths, write_json
+from relabel.contract import FORMAT_VERSION, MANIFEST, RoundRecord, shard_paths
 from relabel.errors import OutputError
+from relabel.writers import make_folder, write_json
 
-__all__ = ["FORMAT_VERSION", "MANIFEST", "write_json"]  # the contract's, for the build's writers
+# the contract's and the writers', for the build's writers
+__all__ = ["FORMAT_VERSION", "MANIFEST", "make_folder", "write_json"]
 LOCK_FILE = ".relabel.lock"
 ROUND_FILE = "round.json"
 _HASH_BLOCK = 1 << 20
@@ -41,18 +43,6 @@ _HASH_BLOCK = 1 << 20
 
 def new_build_id() -> str:
     return uuid.uuid4().hex
-
-
-def make_folder(path: Path, what: str) -> Path:
-    """Create ``path`` (and parents) as a folder; OutputError when a file stands in the way."""
-    for p in (path, *path.parents):
-        if p.exists() and not p.is_dir():
-            raise OutputError(f"{path}: {what}: {p} is a file, not a folder")
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise OutputError(f"{path}: {what}: cannot create the folder ({exc.strerror})") from None
-    return path
 
 
 @contextlib.contextmanager

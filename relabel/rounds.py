@@ -39,6 +39,7 @@ from relabel.contract import (
     write_rounds_file,
 )
 from relabel.errors import OutputError
+from relabel.layout import read_oracle
 from relabel.manifest import (
     ROUND_FILE,
     build_lock,
@@ -190,7 +191,7 @@ def rescore_policy(
     The Q-values come from a critic artifact (``critic_path``) or from a Q-values file
     (``q_values``, any framework's; see :mod:`relabel.qvalues`): exactly one of them. Either
     way the same weights function makes the round from them. A policy whose rounds are made
-    from a policy's actions (VICE) takes ``actions`` instead (see :func:`relabel.learned.vice_scorer`;
+    from a policy's actions (VICE) takes ``actions`` instead (see :func:`relabel.vice.vice_scorer`;
     ``critic_step`` is recorded as the step of the policy that acted).
 
     Rounds go to ``OUT/<policy>/rounds`` and are listed in the manifest, or, with
@@ -212,7 +213,7 @@ def rescore_policy(
         raise OutputError(f"{out / MANIFEST}: the spec has no sharing entry {policy!r}; rebuild the folder")
     scorer: Callable[[_Round], Scorer]
     if facts.round_input == "actions":  # VICE: rewards from a policy's actions
-        from relabel.learned import vice_scorer
+        from relabel.vice import vice_scorer
 
         if actions is None or critic_path is not None or q_values is not None:
             raise OutputError(f"rescore --policy {policy}: give --actions (the policy's actions on the rows), "
@@ -307,12 +308,6 @@ def _previous_tau(job: _Round, name: str) -> float | None:
                           f"(tau_ema {job.previous.tasks.get(name, {}).get('tau_ema')!r}); "
                           f"rescore round {job.k - 1} again")
     return ema
-
-
-def read_oracle(out: Path, policy: str, task: str) -> np.ndarray | None:
-    """(m,) true reward of each row of a rescored policy's task file, where the build wrote it."""
-    path = out / policy / "oracle" / f"{task}.parquet"
-    return pq.read_table(path).column(0).to_numpy() if path.exists() else None
 
 
 def _write_round(job: _Round, final: Path, score: Scorer,

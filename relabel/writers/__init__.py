@@ -6,14 +6,17 @@ interrupted write never leaves a file under its final name that is incomplete.
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 import pyarrow as pa
+
+from relabel.errors import OutputError
 
 
 class TaskWriter(Protocol):
@@ -98,6 +101,23 @@ def write_bytes(path: Path, data: bytes) -> None:
         discard(tmp)
         raise
     publish(tmp, path)
+
+
+def write_json(path: Path, obj: Any) -> None:
+    """Write JSON atomically: temp name, fsync, rename."""
+    write_bytes(path, (json.dumps(obj, indent=2) + "\n").encode())
+
+
+def make_folder(path: Path, what: str) -> Path:
+    """Create ``path`` (and parents) as a folder; OutputError when a file stands in the way."""
+    for p in (path, *path.parents):
+        if p.exists() and not p.is_dir():
+            raise OutputError(f"{path}: {what}: {p} is a file, not a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(f"{path}: {what}: cannot create the folder ({exc.strerror})") from None
+    return path
 
 
 def discard(tmp: Path) -> None:
