@@ -253,7 +253,7 @@ def dry_run_plan(spec: Spec, download: bool, spec_path: str) -> dict[str, Any]:
     elif spec.output.stream:  # its source may not fit in memory: the dry run does not read it
         note = "output.stream: the source is read shard by shard only when built, so the dry run shows no row counts"
     if note is not None:
-        return {"spec": spec.model_dump(mode="json"), "tasks": spec.task_names,
+        return {"spec": spec.model_dump(mode="json"), "tasks": spec.task_names, "source_data": source_data(spec),
                 "policies": {p.kind: {"kind": p.kind, "tasks": {}} for p in spec.sharing}, "note": note}
     prep = prepare(spec, download, False, spec_path)
     manifest = manifest_header(prep, spec_path)

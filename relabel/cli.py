@@ -277,15 +277,7 @@ def _print_policies(manifest: dict[str, Any], title: str) -> None:
 
 def _print_source(manifest: dict[str, Any]) -> None:
     """Say what the rows are; generated stand-in data in bold, so no one takes it for a dataset."""
-    data = manifest.get("source_data")
-    if data is None:  # a build made before manifests recorded it
-        from relabel.api import source_data
-        from relabel.spec import Spec
-
-        try:
-            data = source_data(Spec.model_validate(manifest["spec"]))
-        except (KeyError, ValueError):
-            return
+    data = manifest["source_data"]  # the build's, or the dry run's plan
     out.print(Text(f"data: {data['note']}"), style="bold yellow" if data.get("generated") else "dim")
 
 

@@ -189,7 +189,7 @@ def verify_build_files(out: str | Path, policy: str, manifest: dict[str, Any] | 
     """
     out = Path(out)
     manifest = manifest if manifest is not None else read_manifest(out)
-    known = manifest.get("file_identity") or {}
+    known = manifest["file_identity"]
     for rel in policy_files(manifest, policy):
         problem = check_file(out, rel, known.get(rel), full=True)
         if problem:
@@ -201,7 +201,7 @@ def damaged_files(out: str | Path, manifest: dict[str, Any], full: bool = True) 
     """Check of every recorded file (present, recorded size, and with ``full`` its content hash):
     one line per problem."""
     out = Path(out)
-    known = manifest.get("file_identity") or {}
+    known = manifest["file_identity"]
     rels = list(dict.fromkeys(r for p in manifest["policies"] for r in policy_files(manifest, p)))
     rels += [r for r in known if r not in rels]
     problems = [check_file(out, rel, known.get(rel), full=full) for rel in rels]
@@ -228,7 +228,7 @@ def _metadata(path: Path) -> dict[bytes, bytes] | None:
 
 
 def round_identity(manifest: dict[str, Any], policy: str, k: int) -> dict[str, Any]:
-    return {"build_id": manifest.get("build_id"), "policy": policy, "round": k}
+    return {"build_id": manifest["build_id"], "policy": policy, "round": k}
 
 
 def check_round(folder: Path, manifest: dict[str, Any], k: int) -> None:

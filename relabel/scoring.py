@@ -233,15 +233,10 @@ def conservative_weights(
 
 
 def selection_shares(summary: dict[str, Any]) -> tuple[float, float] | None:
-    """Shares of shared rows weighted below 0.3 and above 0.7 in a round's task summary (records
-    written before those fields: from the histogram's 0.1-wide bins)."""
+    """Shares of shared rows weighted below 0.3 and above 0.7 in a round's task summary (None:
+    a round that does not weight rows, or a task without shared rows)."""
     low, high = summary.get("share_below_0.3"), summary.get("share_above_0.7")
-    if low is not None and high is not None:
-        return float(low), float(high)
-    hist = np.asarray(summary.get("histogram") or [], dtype=np.float64)
-    if len(hist) != 10 or hist.sum() == 0:
-        return None
-    return float(hist[:3].sum() / hist.sum()), float(hist[7:].sum() / hist.sum())
+    return None if low is None or high is None else (float(low), float(high))
 
 
 def weight_summary(w: TaskWeights, shared: np.ndarray, oracle: np.ndarray | None) -> dict[str, Any]:

@@ -121,10 +121,10 @@ def load_dataset(
     if policy not in manifest["policies"]:
         known = ", ".join(sorted(manifest["policies"]))
         raise DataError(f"{out_dir / 'manifest.json'}: no policy {policy!r} (has: {known})")
-    files = manifest["policies"][policy].get("files", {}).get("parquet", {})
+    files = manifest["policies"][policy]["files"]["parquet"]
     _relabel_check(verify_build_files, out_dir, policy, manifest)
     obs_dim, act_dim = int(manifest["obs_dim"]), int(manifest["act_dim"])
-    rels = [files.get(task, f"{policy}/{task}.parquet") for task in tasks]
+    rels = [files[task] for task in tasks]
     store = None
     if manifest.get("layout") == "views":  # observations once, per task labels (train/views.py)
         from train.views import read_views
