@@ -83,7 +83,7 @@ def read_manifest(out_dir: str | Path) -> dict[str, Any]:
     path = Path(out_dir) / contract.MANIFEST
     if not path.is_file():
         raise DataError(f"{path}: not found (not a complete `relabel build` output)")
-    return _relabel_check(contract.read_manifest, out_dir).dump()  # type: ignore[no-any-return]
+    return _relabel_check(contract.read_manifest, out_dir).dump()
 
 
 def own_weight_probability(configured: float | None, manifest: dict[str, Any], policy: str) -> float:
@@ -97,7 +97,7 @@ def own_weight_probability(configured: float | None, manifest: dict[str, Any], p
 def latest_round(out_dir: str | Path, policy: str, root: Path | None = None) -> int:
     """The newest recorded round (the build's records, or the run's ``rounds.json`` under
     ``root``); 0 when there is none. A round folder without a record is not a round."""
-    return _relabel_check(newest_recorded_round, Path(out_dir), policy, root)  # type: ignore[no-any-return]
+    return _relabel_check(newest_recorded_round, Path(out_dir), policy, root)
 
 
 def load_dataset(
