@@ -85,8 +85,10 @@ def fingerprint_run(run_dir: Path) -> dict[str, Any]:
     checkpoint = load_checkpoint(run_dir / "checkpoint.pt")
     out: dict[str, Any] = {"metrics": _digest(json.dumps(rows, sort_keys=True).encode()),
                            "metric_rows": len(rows), "step": int(checkpoint["step"])}  # fmt: skip
-    # Not the config (a new algorithm adds fields) nor the elapsed seconds.
+    # Not the config (a new algorithm adds fields), the elapsed seconds nor the last row's timings.
     state = {k: v for k, v in checkpoint.items() if k not in ("config", "elapsed")}
+    if isinstance(state.get("last_row"), dict):
+        state["last_row"] = {k: v for k, v in state["last_row"].items() if k not in WALL_CLOCK}
     out["checkpoint"] = _digest(json.dumps(_tensor_digests(state), sort_keys=True).encode())
     if (run_dir / "critic" / "critic.pt").is_file():
         out["critic"] = _critic_digest(run_dir / "critic")

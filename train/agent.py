@@ -1,4 +1,4 @@
-"""The trainer's engine: R independent runs of one algorithm (CQL, IQL or RCE) in stacked tensors.
+"""The trainer's engine: R independent runs of one algorithm (:data:`train.algos.REGISTRY`) in stacked tensors.
 
 Every network is a :class:`train.networks.StackedMLP` with weights ``(R, K, in, out)``; one
 update applies one ``baddbmm`` per layer over all runs and members, with plain autograd, the
@@ -21,23 +21,21 @@ from __future__ import annotations
 
 import contextlib
 import copy
-import math
 import sys
 import warnings
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from typing import Any, cast
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from train import cql, iql, rce
+from relabel.capacity import available_memory, size_text
+from train.algos import algorithm
 from train.config import ConfigError, TrainConfig
-from train.losses import Batch, clip_targets, squashed_sample
+from train.losses import Batch, clip_targets
 from train.networks import ALL, StackedMLP
 
-LossFn = Callable[[Any, Batch, tuple[Tensor, ...]], tuple[Tensor, dict[str, Tensor]]]
 _SAID: set[tuple[str, str]] = set()  # (requested, resolved) lines already printed by this process
 
 
@@ -72,39 +70,21 @@ def resolve_precision(requested: str, device: torch.device) -> str:
     return resolved
 
 
-@dataclass(frozen=True)
-class Algorithm:
-    """What the engine needs to know of an algorithm (one registry entry)."""
-
-    losses: LossFn
-    noise: Callable[[Any, int], tuple[Tensor, ...]]
-    value_net: bool  # a state-value network V(x)
-    scalars: tuple[str, ...]  # trainable per-run scalars (R,), initialised by Agent._scalar_init
-    log_std_range: tuple[float, float]
-
-
-ALGORITHMS: dict[str, Algorithm] = {
-    "cql": Algorithm(
-        cql.losses, cql.noise, False, ("log_alpha", "log_alpha_prime"), (cql.LOG_STD_MIN, cql.LOG_STD_MAX)
-    ),
-    "iql": Algorithm(iql.losses, iql.noise, True, (), (iql.LOG_STD_MIN, iql.LOG_STD_MAX)),
-    "rce": Algorithm(
-        rce.losses, rce.noise, False, ("log_alpha", "log_alpha_prime"), (rce.LOG_STD_MIN, rce.LOG_STD_MAX)
-    ),
-}
-
-
 def network_parameters(cfg: TrainConfig, obs_dim: int, act_dim: int, n_tasks: int) -> int:
     """Parameters of one run's networks: the actor, twin critics and their targets, and the value
-    network of algorithms that have one (inputs: the state with a one-hot task id appended)."""
+    network and target actor of algorithms that have them (inputs: the state with a one-hot task
+    id appended)."""
 
     def mlp(widths: list[int]) -> int:
         return sum((a + 1) * b for a, b in zip(widths[:-1], widths[1:], strict=False))
 
-    dx = obs_dim + n_tasks
-    total = mlp([dx, *cfg.actor_hidden, 2 * act_dim]) + 4 * mlp([dx + act_dim, *cfg.critic_hidden, 1])
-    if ALGORITHMS[cfg.algorithm].value_net:
+    dx, record = obs_dim + n_tasks, algorithm(cfg.algorithm)
+    actor = mlp([dx, *cfg.actor_hidden, 2 * act_dim])
+    total = actor + 4 * mlp([dx + act_dim, *cfg.critic_hidden, 1])
+    if record.value_net:
         total += mlp([dx, *cfg.critic_hidden, 1])
+    if record.actor_target:
+        total += actor
     return total
 
 
@@ -112,16 +92,14 @@ def check_network_memory(cfg: TrainConfig, obs_dim: int, act_dim: int, n_tasks: 
                          device: str | torch.device) -> None:
     """Refuse networks that cannot fit before they are allocated: 16 bytes a parameter (float32
     weights, gradients and Adam's two moments), plus a batch's activations (each row through the
-    twin critics for its data, next and 3 x ``n_sampled_actions`` sampled actions, and the actor;
-    float32, as kept for the backward pass), against the device's free memory.
+    twin critics for its data, next and the algorithm's sampled actions, and the actor; float32,
+    as kept for the backward pass), against the device's free memory.
 
     Raises:
         ConfigError: with the estimate and what is available.
     """
-    from relabel.capacity import available_memory, size_text
-
     rows = n_runs * n_tasks * cfg.batch_per_task
-    passes = 2 + 3 * cfg.n_sampled_actions
+    passes = 2 + algorithm(cfg.algorithm).sampled_actions(cfg)
     activations = 4 * rows * (2 * passes * sum(cfg.critic_hidden) + passes * sum(cfg.actor_hidden))
     needed = 16 * n_runs * network_parameters(cfg, obs_dim, act_dim, n_tasks) + activations
     device = torch.device(device)
@@ -158,7 +136,7 @@ class Agent:
         seeds: Sequence[int] | None = None,
         device: str | torch.device | None = None,
     ) -> None:
-        self.cfg, self.algorithm = cfg, ALGORITHMS[cfg.algorithm]
+        self.cfg, self.algorithm = cfg, algorithm(cfg.algorithm)
         self.obs_dim, self.act_dim, self.n_tasks, self.n_runs = obs_dim, act_dim, n_tasks, n_runs
         check_network_memory(cfg, obs_dim, act_dim, n_tasks, n_runs, device if device is not None else cfg.device)
         self.seeds = list(seeds) if seeds is not None else [cfg.seed + r for r in range(n_runs)]
@@ -166,7 +144,6 @@ class Agent:
             raise ValueError(f"need {n_runs} seeds, got {len(self.seeds)}")
         self.device = torch.device(device if device is not None else cfg.device)
         self.precision = resolve_precision(cfg.precision, self.device)
-        self.target_entropy = float(cfg.target_entropy) if cfg.target_entropy is not None else -float(act_dim)
         dx, ln = obs_dim + n_tasks, cfg.layer_norm
         self.nets = nn.ModuleDict(
             {
@@ -181,9 +158,15 @@ class Agent:
             for net in self.nets.values():
                 cast(StackedMLP, net).reset_run(r, gen)
         self.target = copy.deepcopy(self.nets["critic"]).requires_grad_(False)
-        self.scalars = nn.ParameterDict({name: self._scalar_init(name) for name in self.algorithm.scalars})
-        for module in (self.nets, self.target, self.scalars):
-            module.to(self.device)
+        # The target actor (algorithms with one) is kept apart from nets so the others' state is unchanged.
+        self.actor_target = copy.deepcopy(self.nets["actor"]).requires_grad_(False) \
+            if self.algorithm.actor_target else None
+        self.scalars = nn.ParameterDict({
+            s.name: nn.Parameter(torch.full((n_runs,), s.init(cfg))) for s in self.algorithm.scalars
+        })  # fmt: skip
+        for module in (self.nets, self.target, self.actor_target, self.scalars):
+            if module is not None:
+                module.to(self.device)
         self.optimizer = torch.optim.Adam(self._param_groups())
         self.generators = [torch.Generator(self.device).manual_seed(_noise_seed(s)) for s in self.seeds]
         self.target_low: Tensor | None = None
@@ -194,10 +177,6 @@ class Agent:
             torch.compile(losses, dynamic=False) if cfg.compile else losses
         )
 
-    def _scalar_init(self, name: str) -> nn.Parameter:
-        value = math.log(self.cfg.init_alpha) if name == "log_alpha" else 0.0
-        return nn.Parameter(torch.full((self.n_runs,), value))
-
     def _param_groups(self) -> list[dict[str, Any]]:
         cfg = self.cfg
         critics = [p for name, net in self.nets.items() if name != "actor" for p in net.parameters()]
@@ -205,10 +184,7 @@ class Agent:
             {"params": list(self.nets["actor"].parameters()), "lr": cfg.actor_lr},
             {"params": critics, "lr": cfg.critic_lr},
         ]
-        if "log_alpha" in self.scalars:
-            groups.append({"params": [self.scalars["log_alpha"]], "lr": cfg.alpha_lr if cfg.auto_entropy else 0.0})
-            lr_prime = cfg.critic_lr if cfg.cql_lagrange else 0.0
-            groups.append({"params": [self.scalars["log_alpha_prime"]], "lr": lr_prime})
+        groups += [{"params": [self.scalars[s.name]], "lr": s.lr(cfg)} for s in self.algorithm.scalars]
         return groups
 
     def set_target_bounds(self, low: Sequence[float], high: Sequence[float]) -> None:
@@ -227,10 +203,12 @@ class Agent:
         """``x = [s, onehot(task)]``: obs (R, N, obs_dim), task (R, N) -> (R, N, dx)."""
         return torch.cat([obs, F.one_hot(task, self.n_tasks).to(obs.dtype)], dim=-1)
 
-    def policy(self, x: Tensor, log_std_min: float, log_std_max: float, runs: slice = ALL) -> tuple[Tensor, Tensor]:
-        """Actor mean and clamped log-std, (R, N, act_dim) each."""
+    def policy(self, x: Tensor, log_std_min: float, log_std_max: float, runs: slice = ALL, target: bool = False
+               ) -> tuple[Tensor, Tensor]:  # fmt: skip
+        """Actor mean and clamped log-std, (R, N, act_dim) each (``target``: of the target actor)."""
+        net = self.actor_target if target and self.actor_target is not None else self.nets["actor"]
         with self._autocast():
-            out = self.nets["actor"](x.unsqueeze(1), runs)
+            out = net(x.unsqueeze(1), runs)
         mean, log_std = out[:, 0].float().chunk(2, dim=-1)
         return mean, log_std.clamp(log_std_min, log_std_max)
 
@@ -262,10 +240,14 @@ class Agent:
         total, metrics = self._losses(self, batch, draws)
         total.backward()
         self.optimizer.step()
-        with torch.no_grad():
-            critic: list[Tensor] = list(self.nets["critic"].parameters())
-            target: list[Tensor] = list(self.target.parameters())
-            torch._foreach_lerp_(target, critic, self.cfg.polyak)
+        if self.algorithm.updates_targets(self.cfg, self.steps_done):
+            with torch.no_grad():
+                critic: list[Tensor] = list(self.nets["critic"].parameters())
+                target: list[Tensor] = list(self.target.parameters())
+                if self.actor_target is not None:
+                    critic += list(self.nets["actor"].parameters())
+                    target += list(self.actor_target.parameters())
+                torch._foreach_lerp_(target, critic, self.cfg.polyak)
         self.steps_done += 1
         return metrics
 
@@ -282,9 +264,7 @@ class Agent:
             return torch.tanh(mean)
         noise = torch.stack([torch.randn(mean.shape[1:], generator=g, device=self.device)
                              for g in self.generators[runs]])  # fmt: skip
-        if self.algorithm.value_net:  # IQL's Gaussian around tanh(mean), clipped to the box
-            return (torch.tanh(mean) + log_std.exp() * noise).clamp(-1.0, 1.0)
-        return squashed_sample(mean, log_std, noise)[0]
+        return self.algorithm.sample(mean, log_std, noise)
 
     @torch.no_grad()
     def q(self, obs: Tensor, action: Tensor, task: Tensor) -> Tensor:
@@ -307,6 +287,7 @@ class Agent:
             "steps_done": self.steps_done,
             "nets": {name: net.state_dict() for name, net in self.nets.items()},
             "target": self.target.state_dict(),
+            **({"actor_target": self.actor_target.state_dict()} if self.actor_target is not None else {}),
             "scalars": {name: p.detach().clone() for name, p in self.scalars.items()},
             "optimizer": self.optimizer.state_dict(),
             "generators": [g.get_state() for g in self.generators],
@@ -321,6 +302,8 @@ class Agent:
         for name, net in self.nets.items():
             net.load_state_dict(state["nets"][name])
         self.target.load_state_dict(state["target"])
+        if self.actor_target is not None:
+            self.actor_target.load_state_dict(state["actor_target"])
         with torch.no_grad():
             for name, p in self.scalars.items():
                 p.copy_(state["scalars"][name])
@@ -333,7 +316,7 @@ class Agent:
     def run_state_dict(self, run: int) -> dict[str, Any]:
         """The state of run ``run`` alone, shaped as an R=1 agent's :meth:`state_dict`."""
         full = self.state_dict()
-        picked = {key: _pick(full[key], run) for key in ("nets", "target", "scalars")}
+        picked = {key: _pick(full[key], run) for key in _STACKED if key in full}
         optim = full["optimizer"]
         picked["optimizer"] = {"state": _pick(optim["state"], run), "param_groups": optim["param_groups"]}
         return {**full, **picked, "n_runs": 1, "seeds": [self.seeds[run]], "generators": [full["generators"][run]]}
@@ -348,7 +331,7 @@ class Agent:
         steps = {int(s["steps_done"]) for s in states}
         if len(steps) != 1:
             raise ValueError(f"run states are at different steps: {sorted(steps)}")
-        merged = {key: _cat([s[key] for s in states]) for key in ("nets", "target", "scalars")}
+        merged = {key: _cat([s[key] for s in states]) for key in _STACKED if key in states[0]}
         optims = [s["optimizer"] for s in states]
         merged["optimizer"] = {"state": _cat([o["state"] for o in optims]), "param_groups": optims[0]["param_groups"]}
         self.load_state_dict({
@@ -356,6 +339,9 @@ class Agent:
             "seeds": [seed for s in states for seed in s["seeds"]],
             "generators": [g for s in states for g in s["generators"]],
         })  # fmt: skip
+
+
+_STACKED = ("nets", "target", "actor_target", "scalars")  # state entries stacked over runs
 
 
 def _pick(obj: Any, run: int) -> Any:

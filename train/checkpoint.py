@@ -118,8 +118,8 @@ def export_critic(
 ) -> Path:
     """Write one run's twin critic as ``critic.pt`` (TorchScript) + ``critic.json``.
 
-    The folder is written under a temp name and renamed, replacing an older artifact. For IQL
-    the artifact is the min over its twin Q networks, the same contract as CQL's.
+    The folder is written under a temp name and renamed, replacing an older artifact. For every
+    algorithm the artifact is the min over its twin critics (RCE's: its classifier's logits).
 
     Returns:
         The artifact folder.

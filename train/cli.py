@@ -1,4 +1,4 @@
-"""``train``: multi-task CQL on the effective datasets written by ``relabel build``."""
+"""``train``: multi-task offline RL on the effective datasets written by ``relabel build``."""
 
 from __future__ import annotations
 
@@ -8,12 +8,13 @@ from typing import Annotated, NoReturn
 
 import typer
 
+from train.algos import NAMES
 from train.config import TrainError, make_config, read_config_file
 
 app = typer.Typer(
     add_completion=False,
     no_args_is_help=True,
-    help="Multi-task offline RL (CQL, IQL, RCE) on the effective datasets written by `relabel build`.",
+    help=f"Multi-task offline RL ({', '.join(NAMES)}) on the effective datasets written by `relabel build`.",
 )
 
 
@@ -36,10 +37,10 @@ class Profile(StrEnum):
     cpu = "cpu"
 
 
-class Algorithm(StrEnum):
-    cql = "cql"
-    iql = "iql"
-    rce = "rce"
+Algorithm = StrEnum("Algorithm", {name: name for name in NAMES})  # type: ignore[misc]  # the registry's names
+
+
+ALGORITHM_HELP = f"Base algorithm: {', '.join(NAMES)} (train/algos/; default cql; policy rce always trains rce)."
 
 
 class Precision(StrEnum):
@@ -109,7 +110,7 @@ def fit(
     seed: Annotated[int | None, typer.Option(help="Run seed.")] = None,
     device: Annotated[str | None, typer.Option(help="cpu or cuda[:N].")] = None,
     algorithm: Annotated[Algorithm | None, typer.Option(
-        help="Base algorithm: cql (default), iql or rce (policy rce always trains rce).")] = None,
+        help=ALGORITHM_HELP)] = None,
     precision: Annotated[Precision | None, typer.Option(
         help="auto (bf16 where the hardware has bf16 units, else fp32), fp32 or bf16.")] = None,
     run_dir: Annotated[
@@ -121,7 +122,7 @@ def fit(
     ] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.")] = False,
 ) -> None:
-    """Train multi-task CQL on one sharing policy, evaluate, checkpoint, export the critic."""
+    """Train the base algorithm on one sharing policy, evaluate, checkpoint, export the critic."""
     from train.loop import fit as fit_run
     from train.loop import relabel_rescore_hook
 
@@ -180,7 +181,7 @@ def compare(
     profile: Annotated[Profile, typer.Option(help="Base settings.")] = Profile.cpu,
     steps: Annotated[int | None, typer.Option(help="Gradient updates per run.")] = None,
     algorithm: Annotated[Algorithm | None, typer.Option(
-        help="Base algorithm: cql (default), iql or rce (policy rce always trains rce).")] = None,
+        help=ALGORITHM_HELP)] = None,
     precision: Annotated[Precision | None, typer.Option(
         help="auto (bf16 where the hardware has bf16 units, else fp32), fp32 or bf16.")] = None,
     device: Annotated[str | None, typer.Option(help="cpu or cuda[:N].")] = None,

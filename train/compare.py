@@ -93,7 +93,7 @@ def run_grid(out: Path, runs: Sequence[RunRef], config: TrainConfig, progress: b
         if engine == "ray":
             from train.ray_grid import train_chunks
 
-            train_chunks(out, chunks, config, many, ray_address, done=finished)
+            train_chunks(out, chunks, config, many, ray_address, train=train_chunk, done=finished)
             return
         for chunk in chunks:
             train_chunk(out, chunk, config, many, progress)

@@ -298,6 +298,8 @@ def _check_resumable(cfg: TrainConfig, saved: dict[str, Any], where: Path) -> No
     for name in TrainConfig.model_fields:
         if name in RESUMABLE_CHANGES:
             continue
+        if name not in saved and current[name] == TrainConfig.model_fields[name].default:
+            continue  # a field added since (a new algorithm's section) at its default
         if current[name] != saved.get(name):
             raise ConfigError(
                 f"{where}: {name}: {current[name]!r} differs from the checkpoint's "

@@ -1,4 +1,4 @@
-"""Pieces both algorithms use: the batch, TD targets and their clipping, the weighted TD loss,
+"""Pieces the algorithms share: the batch, TD targets and their clipping, the weighted TD loss,
 and the tanh-Gaussian sample. Every function is pure and returns one value per run (R,)."""
 
 from __future__ import annotations

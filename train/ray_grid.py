@@ -45,25 +45,26 @@ def worker_config(config: TrainConfig) -> TrainConfig:
 
 
 def train_chunks(out: Path, chunks: Sequence[Sequence[Any]], config: TrainConfig,
-                 fit_many: Callable[..., Any] | None, address: str | None,
+                 fit_many: Callable[..., Any] | None, address: str | None, train: Callable[..., None],
                  done: Callable[[Sequence[Any]], None] | None = None) -> None:
-    """Train every chunk (a list of :class:`train.compare.RunRef`) as one Ray task;
-    ``done(chunk)`` is called in the driver as each finishes, in finishing order."""
+    """Train every chunk (a list of :class:`train.compare.RunRef`) as one Ray task running
+    ``train(out, chunk, config, fit_many, progress=False)`` (:func:`train.compare.train_chunk`,
+    passed in so this module does not import its caller); ``done(chunk)`` is called in the
+    driver as each finishes, in finishing order."""
     from relabel.engines.ray import ray_map
     from relabel.errors import RelabelError
 
     cfg = worker_config(config)
     gpus = 1 if cfg.device.startswith("cuda") else 0
     try:
-        ray_map(_train_chunk, (out, cfg, fit_many), [(list(chunk),) for chunk in chunks], address=address,
+        ray_map(_train_chunk, (out, cfg, fit_many, train), [(list(chunk),) for chunk in chunks], address=address,
                 workers=None, num_gpus=gpus, errors=(TrainError,), failure=TrainError,
                 done=None if done is None else lambda i, _: done(chunks[i]))
     except RelabelError as exc:  # joining the cluster (an address nothing answers at)
         raise TrainError(str(exc)) from None
 
 
-def _train_chunk(shared: tuple[Path, TrainConfig, Callable[..., Any] | None], chunk: list[Any]) -> None:
-    from train.compare import train_chunk
-
-    out, config, fit_many = shared
-    train_chunk(out, chunk, config, fit_many, progress=False)
+def _train_chunk(shared: tuple[Path, TrainConfig, Callable[..., Any] | None, Callable[..., None]],
+                 chunk: list[Any]) -> None:  # fmt: skip
+    out, config, fit_many, train = shared
+    train(out, chunk, config, fit_many, progress=False)

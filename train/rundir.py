@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from relabel.writers import write_bytes
+from train.errors import TrainError
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -100,8 +101,6 @@ class RunDir:
     def prepare(self, out_dir: Path, policy: str) -> None:
         """Create the folder and write run.json."""
         if self.path.exists() and not self.path.is_dir():
-            from train.config import TrainError
-
             raise TrainError(f"{self.path}: run folder is a file")
         self.path.mkdir(parents=True, exist_ok=True)
         write_json(self.path / "run.json", {"out_dir": str(Path(out_dir).resolve()), "policy": policy})
@@ -142,8 +141,6 @@ class RunDir:
 
     def read_run(self) -> dict[str, Any]:
         """run.json's content."""
-        from train.config import TrainError
-
         path = self.path / "run.json"
         if not path.is_file():
             raise TrainError(f"{path}: not found (not a run directory)")

@@ -1,4 +1,4 @@
-"""Peer check: d3rlpy 2.8.1's CQL or IQL trained on one task of our HDF5 export, evaluated by our evaluator.
+"""Peer check: d3rlpy 2.8.1's CQL, IQL or TD3+BC trained on one task of our HDF5 export, evaluated by our evaluator.
 
 d3rlpy trains in its own venv (``benchmarks/peers/d3rlpy_venv.sh``; it pins gymnasium 1.0) on the
 group ``TASK`` of ``OUT/<policy>.hdf5`` (D4RL keys, as any D4RL-style reader sees them), at its
@@ -6,7 +6,9 @@ default settings but for ``--batch`` and ``--steps``. Every ``--eval-every`` upd
 is saved as TorchScript (``save_policy``); then, in this venv, ``train.evaluate.evaluate`` rolls
 each saved policy out on ``TASK`` for ``--episodes`` episodes from the build's evaluation seed,
 exactly as it evaluates our runs. The score is the mean of the last 3 evaluations, as for our
-runs. Results go to ``DEST/peer.json``.
+runs. Results go to ``DEST/peer.json``. ``--algo td3bc`` is d3rlpy's TD3PlusBC at its defaults
+(alpha 2.5, smoothing noise 0.2 clipped at 0.5, actor every 2nd update, no observation scaler),
+the peer of ``train fit OUT --policy none --algorithm td3bc`` on a one-task build.
 
     python benchmarks/peers/peer_d3rlpy.py runs/metaworld_door_drawer --policy none --task drawer-close \\
         --algo iql --steps 20000 --batch 256 --eval-every 5000 --episodes 50 --seed 0 --dest results/peers/x
@@ -43,7 +45,8 @@ def train_worker(args: argparse.Namespace) -> None:
         timeouts=timeouts.astype(np.float32),
     )  # fmt: skip
     d3rlpy.seed(args.seed)
-    config = {"cql": d3rlpy.algos.CQLConfig, "iql": d3rlpy.algos.IQLConfig}[args.algo](batch_size=args.batch)
+    configs = {"cql": d3rlpy.algos.CQLConfig, "iql": d3rlpy.algos.IQLConfig, "td3bc": d3rlpy.algos.TD3PlusBCConfig}
+    config = configs[args.algo](batch_size=args.batch)
     algo = config.create(device="cpu:0")
     dest = Path(args.dest)
     dest.mkdir(parents=True, exist_ok=True)
@@ -93,7 +96,7 @@ def main() -> None:
     parser.add_argument("out", help="a relabel build folder with an HDF5 export")
     parser.add_argument("--policy", default="none")
     parser.add_argument("--task", required=True)
-    parser.add_argument("--algo", choices=["cql", "iql"], default="iql")
+    parser.add_argument("--algo", choices=["cql", "iql", "td3bc"], default="iql")
     parser.add_argument("--steps", type=int, default=20_000)
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--eval-every", type=int, default=5_000)

@@ -1,5 +1,5 @@
 """The engine: stacked runs equal separate runs, runs stay apart, state round trips, learning,
-bf16 against fp32, LayerNorm, torch.compile; for both algorithms."""
+bf16 against fp32, LayerNorm, torch.compile; for every algorithm of the registry."""
 
 from __future__ import annotations
 
@@ -7,12 +7,17 @@ import pytest
 import torch
 
 from train.agent import Agent
+from train.algos import REGISTRY
 from train.config import make_config
 from train.losses import Batch
 from train.networks import StackedMLP
 
 OBS, ACT, TASKS = 3, 2, 3
-ALGORITHMS = ("cql", "iql")
+ALGORITHMS = ("cql", "iql", "td3bc")  # and rce, which needs reward-1 rows (tests/train/test_rce.py)
+
+
+def test_every_registered_algorithm_is_tested_here():
+    assert {*ALGORITHMS, "rce"} == set(REGISTRY)
 
 
 @pytest.fixture
@@ -111,8 +116,9 @@ def test_run_state_dict_continues_like_the_ensemble(gen, algorithm):
         torch.testing.assert_close(got[key], want[key], rtol=0, atol=0)
 
 
-def test_state_dict_round_trip_is_exact(gen, tmp_path):
-    cfg = small_config()
+@pytest.mark.parametrize("algorithm", ALGORITHMS)
+def test_state_dict_round_trip_is_exact(gen, tmp_path, algorithm):
+    cfg = small_config(algorithm=algorithm)
     model = Agent(cfg, OBS, ACT, TASKS, n_runs=2)
     model.update(random_batch(gen, 2, 12))
     path = tmp_path / "state.pt"
@@ -123,8 +129,9 @@ def test_state_dict_round_trip_is_exact(gen, tmp_path):
     first, second = model.update(batch), clone.update(batch)
     for key in first:
         torch.testing.assert_close(first[key], second[key], rtol=0, atol=0)
+    other = "cql" if algorithm != "cql" else "iql"
     with pytest.raises(ValueError, match="algorithm"):
-        Agent(small_config(algorithm="iql"), OBS, ACT, TASKS, n_runs=2).load_state_dict(model.state_dict())
+        Agent(small_config(algorithm=other), OBS, ACT, TASKS, n_runs=2).load_state_dict(model.state_dict())
 
 
 @pytest.mark.parametrize("algorithm", ALGORITHMS)

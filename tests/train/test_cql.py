@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from train.cql import alpha_loss, alpha_prime_loss, conservative_loss, cql_penalty, policy_loss
+from train.algos.cql import alpha_loss, alpha_prime_loss, conservative_loss, cql_penalty, policy_loss
 from train.losses import clip_targets, q_loss, squashed_sample, td_target
 
 R, K, B, S = 2, 2, 5, 7

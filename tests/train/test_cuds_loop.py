@@ -33,7 +33,7 @@ def tiny_config(**changes):
     return make_config("cpu", **{"precision": "fp32", **base, **changes})
 
 
-@pytest.mark.parametrize("algorithm", ["cql", "iql"])
+@pytest.mark.parametrize("algorithm", ["cql", "iql", "td3bc"])
 def test_cuds_loop_two_rounds_weights_change(tmp_path, monkeypatch, algorithm):
     out, run = build_cuds(tmp_path, monkeypatch)
     cfg = tiny_config(algorithm=algorithm)

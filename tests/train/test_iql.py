@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from train.agent import Agent
+from train.algos.iql import advantage_weights, awr_loss, expectile_loss
 from train.config import make_config
-from train.iql import advantage_weights, awr_loss, expectile_loss
 from train.losses import Batch, gaussian_log_prob
 
 R, B, ACT = 2, 6, 2

@@ -12,8 +12,8 @@ import torch
 
 from relabel.registry import REGISTRY
 from tests.train.conftest import TINY_TRAINER, record_identity, write_fake_out
-from train import rce
 from train.agent import Agent
+from train.algos import rce
 from train.compare import _fit_chunk
 from train.config import ConfigError, TrainError, make_config
 from train.loop import fit, fit_many, run_algorithm

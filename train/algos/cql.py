@@ -35,18 +35,57 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import TYPE_CHECKING, NamedTuple
+from typing import TYPE_CHECKING, NamedTuple, cast
 
 import torch
+from pydantic import Field
 from torch import Tensor
 
+from train.algos.base import Algorithm, Scalar
 from train.losses import Batch, q_loss, squashed_sample, td_target
+from train.settings import BaseConfig
 
 if TYPE_CHECKING:
     from train.agent import Agent
 
 ALPHA_PRIME_MAX = 1e6
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
+
+
+class CQLConfig(BaseConfig):
+    """CQL's section (RCE's too: its classifier carries the same penalty and actor)."""
+
+    alpha_lr: float = Field(1e-4, gt=0.0)
+    """CQL: Adam learning rate of the entropy temperature (the Lagrange multiplier uses critic_lr)."""
+    auto_entropy: bool = True
+    """CQL: tune ``alpha`` towards ``target_entropy``; when False ``alpha`` stays at ``init_alpha``."""
+    init_alpha: float = Field(1.0, gt=0.0)
+    """CQL: initial entropy temperature."""
+    target_entropy: float | None = None
+    """CQL: entropy target; None means ``-act_dim``."""
+    backup_entropy: bool = False
+    """CQL: subtract ``alpha log pi(a'|x')`` in the TD target (off in the CQL/CORL defaults)."""
+    n_sampled_actions: int = Field(10, ge=1)
+    """CQL: ``n``, actions per row from each of uniform, ``pi(.|s)`` and ``pi(.|s')``."""
+    cql_alpha: float = Field(5.0, ge=0.0)
+    """CQL: weight of the penalty (CQL paper: 5.0 for AntMaze-like sparse tasks)."""
+    cql_temperature: float = Field(1.0, gt=0.0)
+    """CQL: temperature ``T`` of the log-sum-exp."""
+    cql_lagrange: bool = False
+    """CQL: tune a multiplier ``alpha'`` so the gap is pushed to ``target_action_gap``."""
+    target_action_gap: float = 5.0
+    """CQL: gap threshold of the Lagrange variant (CQL paper: 5.0 for AntMaze)."""
+
+
+def settings(agent: Agent) -> CQLConfig:
+    """The agent's config, typed as CQL's section (it holds every registered section)."""
+    return cast(CQLConfig, agent.cfg)
+
+
+def target_entropy(agent: Agent) -> float:
+    """``target_entropy``, or ``-act_dim`` when it is None."""
+    value = settings(agent).target_entropy
+    return float(value) if value is not None else -float(agent.act_dim)
 
 
 def cql_penalty(
@@ -94,7 +133,7 @@ def alpha_loss(log_alpha: Tensor, log_pi: Tensor, target_entropy: float) -> Tens
 
 def noise(agent: Agent, rows: int) -> tuple[Tensor, Tensor]:
     """Per-run draws from each run's own generator: normals (R, 2, B, 1+n, da), uniform actions (R, B, n, da)."""
-    n, da, dev = agent.cfg.n_sampled_actions, agent.act_dim, agent.device
+    n, da, dev = settings(agent).n_sampled_actions, agent.act_dim, agent.device
     normals = [torch.randn((2, rows, 1 + n, da), generator=g, device=dev) for g in agent.generators]
     uniforms = [torch.rand((rows, n, da), generator=g, device=dev) for g in agent.generators]
     return torch.stack(normals), torch.stack(uniforms) * 2.0 - 1.0
@@ -141,7 +180,7 @@ def proposals(agent: Agent, step: ActorStep, draws: tuple[Tensor, ...]) -> tuple
 def conservative_term(agent: Agent, q_samples: Tensor, log_dens: Tensor, q_data: Tensor, weights: Tensor
                       ) -> tuple[Tensor, dict[str, Tensor]]:  # fmt: skip
     """The CQL term of the critic loss (plus the Lagrange multiplier's loss), (R,), and its metrics."""
-    cfg = agent.cfg
+    cfg = settings(agent)
     gaps = cql_penalty(q_samples, log_dens, q_data, weights, cfg.cql_temperature)
     log_alpha_prime = agent.scalars["log_alpha_prime"]
     alpha_prime = log_alpha_prime.exp().clamp(0.0, ALPHA_PRIME_MAX).detach() if cfg.cql_lagrange else None
@@ -159,7 +198,7 @@ def actor_losses(agent: Agent, step: ActorStep, weights: Tensor, value: Callable
     min at a~ (R, B), the quantity the actor maximises."""
     q_pi = value(agent.critic_q(step.x, step.a_pi.unsqueeze(2), detach=True).amin(1).squeeze(-1))
     loss_pi = policy_loss(step.logp_pi, q_pi, step.alpha, weights)
-    loss_alpha = alpha_loss(agent.scalars["log_alpha"], step.logp_pi.detach(), agent.target_entropy)
+    loss_alpha = alpha_loss(agent.scalars["log_alpha"], step.logp_pi.detach(), target_entropy(agent))
     metrics = {"policy_loss": loss_pi, "alpha_loss": loss_alpha, "alpha": step.alpha,
                "entropy": -step.logp_pi.mean(-1)}  # fmt: skip
     return loss_pi + loss_alpha, metrics, q_pi
@@ -167,7 +206,7 @@ def actor_losses(agent: Agent, step: ActorStep, weights: Tensor, value: Callable
 
 def losses(agent: Agent, batch: Batch, draws: tuple[Tensor, ...]) -> tuple[Tensor, dict[str, Tensor]]:
     """Summed CQL loss of every run (scalar, for backward) and per-run metrics (R,)."""
-    cfg = agent.cfg
+    cfg = settings(agent)
     step = actor_step(agent, batch, draws[0])
     with torch.no_grad():
         q_next = step.next_value
@@ -184,3 +223,27 @@ def losses(agent: Agent, batch: Batch, draws: tuple[Tensor, ...]) -> tuple[Tenso
                "q_target_mean": y.mean(-1)}  # fmt: skip
     total = loss_q + loss_cql + loss_actor
     return total.sum(), {k: v.detach() for k, v in metrics.items()}
+
+
+def sample(mean: Tensor, log_std: Tensor, normals: Tensor) -> Tensor:
+    """The tanh-Gaussian's reparameterised sample."""
+    return squashed_sample(mean, log_std, normals)[0]
+
+
+# The entropy temperature (fixed unless auto_entropy) and the Lagrange multiplier (fixed unless cql_lagrange).
+SCALARS = (
+    Scalar("log_alpha", lambda cfg: math.log(cfg.init_alpha), lambda cfg: cfg.alpha_lr if cfg.auto_entropy else 0.0),
+    Scalar("log_alpha_prime", lambda cfg: 0.0, lambda cfg: cfg.critic_lr if cfg.cql_lagrange else 0.0),
+)
+
+ALGORITHM = Algorithm(
+    name="cql",
+    summary="CQL(H), the paper's: a penalty on Q at sampled actions, SAC actor",
+    settings=CQLConfig,
+    losses=losses,
+    noise=noise,
+    sample=sample,
+    log_std_range=(LOG_STD_MIN, LOG_STD_MAX),
+    sampled_actions=lambda cfg: 3 * cfg.n_sampled_actions,
+    scalars=SCALARS,
+)

@@ -1,7 +1,7 @@
 r"""Multi-task IQL (Kostrikov, Nair and Levine, 2022: "Offline Reinforcement Learning with
 Implicit Q-Learning") with row weights, on the same stacked networks as CQL.
 
-Notation as in :mod:`train.cql`: rows ``(s, a, r, s', d, w, i)``, ``x = [s, onehot(i)]``, twin
+Notation as in :mod:`train.algos.cql`: rows ``(s, a, r, s', d, w, i)``, ``x = [s, onehot(i)]``, twin
 critics ``Q_k`` with Polyak targets ``Qbar_k``, and a value network ``V``. Every loss is a mean
 over the rows of one run, each row multiplied by its weight ``w`` (the CUDS/CDS weight on
 shared rows), so weights change IQL's losses as they change CQL's.
@@ -44,17 +44,37 @@ queried at actions outside the data during training), not from a CQL penalty.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal, cast
 
 import torch
+from pydantic import Field
 from torch import Tensor
 
+from train.algos.base import Algorithm
 from train.losses import Batch, gaussian_log_prob, imitation_diagnostics, q_loss, td_target
+from train.settings import BaseConfig
 
 if TYPE_CHECKING:
     from train.agent import Agent
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+
+
+class IQLConfig(BaseConfig):
+    """IQL's section."""
+
+    iql_expectile: float = Field(0.7, gt=0.0, lt=1.0)
+    """IQL: expectile ``tau`` of the value loss (reference: 0.7 locomotion, 0.9 AntMaze)."""
+    iql_temperature: float = Field(3.0, gt=0.0)
+    """IQL: inverse temperature ``beta`` of advantage-weighted regression (reference: 3.0; 10.0 AntMaze)."""
+    iql_max_weight: float = Field(100.0, gt=0.0)
+    """IQL: clip of ``exp(beta * advantage)`` (reference: 100)."""
+    iql_actor: Literal["awr", "qmax"] = "awr"
+    """IQL: policy extraction, ``awr`` (the reference's advantage-weighted regression: imitates every
+    batch row, shared ones included, in proportion to its weight) or ``qmax`` (maximise the learned Q
+    at the batch's states with a behaviour-cloning term on the task's own rows only; ``train.algos.iql``)."""
+    iql_qmax_alpha: float = Field(2.5, gt=0.0)
+    """IQL ``qmax``: ``alpha`` of ``lambda = alpha / mean|Q|`` (TD3+BC's 2.5)."""
 
 
 def expectile_loss(diff: Tensor, expectile: float, weights: Tensor) -> Tensor:
@@ -92,7 +112,7 @@ def noise(agent: Agent, rows: int) -> tuple[Tensor, ...]:
 
 def losses(agent: Agent, batch: Batch, draws: tuple[Tensor, ...]) -> tuple[Tensor, dict[str, Tensor]]:
     """Summed IQL loss of every run (scalar, for backward) and per-run metrics (R,)."""
-    cfg = agent.cfg
+    cfg = cast(IQLConfig, agent.cfg)
     x, xn = agent.states(batch.obs, batch.task), agent.states(batch.next_obs, batch.task)
     data_action = batch.action.unsqueeze(2)
     with torch.no_grad():
@@ -123,3 +143,21 @@ def losses(agent: Agent, batch: Batch, draws: tuple[Tensor, ...]) -> tuple[Tenso
         **imitation_diagnostics(adv_w, imitation.detach(), batch.shared),
     }
     return (loss_v + loss_q + loss_pi).sum(), {k: v.detach() for k, v in metrics.items()}
+
+
+def sample(mean: Tensor, log_std: Tensor, normals: Tensor) -> Tensor:
+    """The reference's Gaussian around ``tanh(mean)``, clipped to the action box."""
+    return (torch.tanh(mean) + log_std.exp() * normals).clamp(-1.0, 1.0)
+
+
+ALGORITHM = Algorithm(
+    name="iql",
+    summary="IQL: in-sample expectile value, no sampled actions; AWR or Q-max actor",
+    settings=IQLConfig,
+    losses=losses,
+    noise=noise,
+    sample=sample,
+    log_std_range=(LOG_STD_MIN, LOG_STD_MAX),
+    sampled_actions=lambda cfg: 0,
+    value_net=True,
+)

@@ -37,9 +37,9 @@ of the logit), ``v`` the row weight and ``m`` the example mask below. Two choice
   detached. A batch holds the task's examples at their frequency in its data, so the examples
   term is a mean over the examples the batch happens to contain (zero when it has none).
 
-CQL(H) regulariser on the classifier's logits, exactly :func:`train.cql.cql_penalty` with
+CQL(H) regulariser on the classifier's logits, exactly :func:`train.algos.cql.cql_penalty` with
 ``Q = l`` (``cql_alpha``, ``cql_temperature``, ``n_sampled_actions``, optional Lagrange), over
-the transitions with their row weights; ``L_cql`` as in :mod:`train.cql`. ``cql_alpha: 0`` drops
+the transitions with their row weights; ``L_cql`` as in :mod:`train.algos.cql`. ``cql_alpha: 0`` drops
 the term and its sampled actions: RCE as its paper states it. The term acts on logits, which
 the classifier loss does not hold in place (its gradient vanishes as a logit falls below its
 label's), so at a fixed weight it can pull every logit down without bound.
@@ -54,14 +54,16 @@ The exported critic (``Agent.q``) is ``min_k l_k``, the classifier's logit.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, cast
 
 import torch
 import torch.nn.functional as F
+from pydantic import model_validator
 from torch import Tensor
 
-from train import cql
-from train.cql import LOG_STD_MAX, LOG_STD_MIN, noise
+from train.algos import cql
+from train.algos.base import Algorithm
+from train.algos.cql import LOG_STD_MAX, LOG_STD_MIN, noise
 from train.losses import Batch
 
 if TYPE_CHECKING:
@@ -69,7 +71,18 @@ if TYPE_CHECKING:
 
 LOGIT_MAX = 30.0  # w = exp(logit) <= e^30: finite in fp32, far beyond any odds the data supports
 
-__all__ = ["LOG_STD_MAX", "LOG_STD_MIN", "classifier_loss", "example_mask", "labels", "losses", "noise"]
+__all__ = ["ALGORITHM", "LOG_STD_MAX", "LOG_STD_MIN", "RCEConfig", "classifier_loss", "example_mask", "labels",
+           "losses", "noise"]
+
+
+class RCEConfig(cql.CQLConfig):
+    """RCE's section: CQL's fields (penalty on the logits, entropy, sampled actions)."""
+
+    @model_validator(mode="after")
+    def _rce_examples(self) -> RCEConfig:
+        if self.algorithm == "rce" and self.reward_scale == 0:
+            raise ValueError("rce picks its success examples by the raw reward, so reward_scale must not be 0")
+        return self
 
 
 def example_mask(rewards: Tensor, reward_scale: float, reward_bias: float) -> Tensor:
@@ -108,7 +121,7 @@ def classifier_loss(
 
 def losses(agent: Agent, batch: Batch, draws: tuple[Tensor, ...]) -> tuple[Tensor, dict[str, Tensor]]:
     """Summed RCE (+ CQL) loss of every run (scalar, for backward) and per-run metrics (R,)."""
-    cfg = agent.cfg
+    cfg = cast(RCEConfig, agent.cfg)
     step = cql.actor_step(agent, batch, draws[0])
     with torch.no_grad():
         targets, label_weights = labels(step.next_value, batch.terminal, cfg.discount)
@@ -129,3 +142,16 @@ def losses(agent: Agent, batch: Batch, draws: tuple[Tensor, ...]) -> tuple[Tenso
     metrics = {**metrics, **actor_metrics, "q_mean": l_all[..., 0].mean((1, 2)), "c_mean": c_pi.mean(-1),
                "label_mean": targets.mean(-1), "examples": examples.mean(-1)}  # fmt: skip
     return (total + loss_actor).sum(), {k: v.detach() for k, v in metrics.items()}
+
+
+ALGORITHM = Algorithm(
+    name="rce",
+    summary="RCE: a classifier of the task's reward-1 rows as success examples, with the CQL penalty",
+    settings=RCEConfig,
+    losses=losses,
+    noise=noise,
+    sample=cql.sample,
+    log_std_range=(LOG_STD_MIN, LOG_STD_MAX),
+    sampled_actions=lambda cfg: 3 * cfg.n_sampled_actions,
+    scalars=cql.SCALARS,
+)

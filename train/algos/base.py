@@ -1,0 +1,70 @@
+"""What the engine (:class:`train.agent.Agent`) needs to know of a base algorithm: one record.
+
+An algorithm's file (``train/algos/<name>.py``) holds its settings (a :class:`~train.settings.BaseConfig`
+subclass), its losses with their equations in the docstring, and one :class:`Algorithm` record;
+:data:`train.algos.REGISTRY` lists them. The engine owns the networks: an actor
+(mean and log-std per action dimension), twin critics and their Polyak targets, plus what a
+record asks for (a state-value network, a target actor, trainable per-run scalars).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from torch import Tensor
+
+from train.losses import Batch
+from train.settings import BaseConfig
+
+LossFn = Callable[[Any, Batch, tuple[Tensor, ...]], tuple[Tensor, dict[str, Tensor]]]
+# (agent, rows per run) -> draws from each run's own generator, made outside any compiled code
+NoiseFn = Callable[[Any, int], tuple[Tensor, ...]]
+# (mean, log_std, standard normals) of the actor -> a stochastic action in [-1, 1]
+SampleFn = Callable[[Tensor, Tensor, Tensor], Tensor]
+
+
+@dataclass(frozen=True)
+class Scalar:
+    """A trainable per-run scalar (R,): its initial value and Adam learning rate from the config."""
+
+    name: str
+    init: Callable[[Any], float]
+    lr: Callable[[Any], float]
+
+
+@dataclass(frozen=True)
+class Algorithm:
+    """One registry entry.
+
+    Attributes:
+        name: the config's and the CLI's name (``algorithm: <name>``).
+        summary: one line for ``--help`` and the README table.
+        settings: the algorithm's config section, a subclass of :class:`BaseConfig`.
+        losses: ``(agent, batch, draws) -> (summed loss, metrics (R,) per name)``.
+        noise: the random draws one update needs (see ``NoiseFn``).
+        sample: a stochastic action (``Agent.act(deterministic=False)``).
+        log_std_range: clamp of the actor's log-std.
+        sampled_actions: critic passes per row beyond the data's (for the memory estimate).
+        value_net: a state-value network ``V(x)``.
+        actor_target: a Polyak target of the actor.
+        scalars: trainable per-run scalars, in optimiser order.
+        updates_targets: ``(steps done before this update) -> whether it moves the targets``.
+    """
+
+    name: str
+    summary: str
+    settings: type[BaseConfig]
+    losses: LossFn
+    noise: NoiseFn
+    sample: SampleFn
+    log_std_range: tuple[float, float]
+    sampled_actions: Callable[[Any], int]
+    value_net: bool = False
+    actor_target: bool = False
+    scalars: tuple[Scalar, ...] = field(default=())
+    updates_targets: Callable[[Any, int], bool] = lambda cfg, step: True
+
+
+__all__ = ["Algorithm", "LossFn", "NoiseFn", "SampleFn", "Scalar"]
