@@ -252,11 +252,3 @@ def share_filtered(ctx: Context, task: int, params: Any) -> TaskPlan:
                           f"shared data cannot reach success_rate {params.success_rate}")
     rng = np.random.default_rng([params.seed, task])
     return _uds_plan(ctx, task, own, others[filtered_rows(successes, params.success_rate, rng)])
-
-
-def plan_task(kind: str, ctx: Context, task: int, params: PolicyModel | None = None) -> TaskPlan:
-    """The plan of one task under the policy ``kind`` (default parameters unless given)."""
-    from relabel.registry import policy_kind
-
-    entry = policy_kind(kind)
-    return entry.plan(ctx, task, params if params is not None else entry.params(kind=kind))

@@ -112,3 +112,12 @@ def point_spec(tmp_path: Path, source: dict, **over) -> Path:
 def point_source(tmp_path) -> dict:
     path = write_point_minari(tmp_path / "src-root", "point-random-v0")
     return {"kind": "minari", "path": str(path)}
+
+
+def plan_task(kind: str, ctx, task: int, params=None):
+    """The plan of one task under the policy ``kind`` (default parameters unless given), through
+    the registry as a build calls it."""
+    from relabel.registry import policy_kind
+
+    entry = policy_kind(kind)
+    return entry.plan(ctx, task, params if params is not None else entry.params(kind=kind))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import warnings
+from collections.abc import Sequence
 
 import minari
 import mujoco
@@ -29,6 +30,24 @@ def _load(path):
 # --- PointMaze --------------------------------------------------------------------------------
 
 
+def pd_planner_policy(maze_map: Sequence[Sequence[int | str]], target_xy: Sequence[float]):
+    """A noise-free policy ``obs -> action`` that drives the point mass to ``target_xy``.
+
+    ``obs`` is either the PointMaze dict observation or its (4,) ``observation`` entry
+    (x, y, vx, vy). The plan runs to the cell containing the target, then straight at it.
+    """
+    waypoints = planner.WaypointPlanner(maze_map)
+    tx, ty = float(target_xy[0]), float(target_xy[1])
+    waypoints.set_target(waypoints.grid.xy_cell(tx, ty), (tx, ty))
+
+    def policy(obs) -> np.ndarray:
+        state = obs["observation"] if isinstance(obs, dict) else obs
+        x, y, vx, vy = (float(v) for v in state[:4])
+        return np.asarray(waypoints.act(x, y, vx, vy), dtype=np.float32)
+
+    return policy
+
+
 def test_planner_reaches_random_goals_in_medium_maze():
     env = pointmaze.make_pointmaze_env("medium", episode_steps=600)
     env.reset(seed=0)
@@ -40,7 +59,7 @@ def test_planner_reaches_random_goals_in_medium_maze():
         start, goal = rng.choice(len(cells), 2, replace=False)
         obs, _ = env.reset(options={"reset_cell": np.array(cells[start]),
                                     "goal_cell": np.array(cells[goal])})
-        policy = planner.pd_planner_policy(maze_map, obs["desired_goal"])
+        policy = pd_planner_policy(maze_map, obs["desired_goal"])
         for _ in range(600):
             obs, _, _, _, info = env.step(policy(obs))
             if info["success"]:

@@ -10,9 +10,9 @@ import pytest
 from relabel import api
 from relabel.classifier import auc, load_classifier
 from relabel.learned import RewardPredictor, row_features
-from relabel.policies import Context, plan_task
+from relabel.policies import Context
 from relabel.spec import load_spec
-from tests.relabel.conftest import point_spec
+from tests.relabel.conftest import plan_task, point_spec
 
 FAST = {"hidden": [32, 32], "steps": 300, "batch_size": 64}
 

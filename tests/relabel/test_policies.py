@@ -8,7 +8,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from relabel.errors import SourceError
-from relabel.policies import Context, plan_task
+from relabel.policies import Context
+from tests.relabel.conftest import plan_task
 
 
 def make_context(seed: int, n: int = 200, n_tasks: int = 3, binary: bool = True,

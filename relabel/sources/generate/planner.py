@@ -164,21 +164,3 @@ class WaypointPlanner:
     def act(self, x: float, y: float, vx: float, vy: float) -> tuple[float, float]:
         """Noise-free action toward the current target."""
         return pd_action((x, y), (vx, vy), self.waypoint(x, y))
-
-
-def pd_planner_policy(maze_map: Sequence[Sequence[int | str]], target_xy: Sequence[float]):
-    """A noise-free policy ``obs -> action`` that drives the point mass to ``target_xy``.
-
-    ``obs`` is either the PointMaze dict observation or its (4,) ``observation`` entry
-    (x, y, vx, vy). The plan runs to the cell containing the target, then straight at it.
-    """
-    planner = WaypointPlanner(maze_map)
-    tx, ty = float(target_xy[0]), float(target_xy[1])
-    planner.set_target(planner.grid.xy_cell(tx, ty), (tx, ty))
-
-    def policy(obs) -> np.ndarray:
-        state = obs["observation"] if isinstance(obs, dict) else obs
-        x, y, vx, vy = (float(v) for v in state[:4])
-        return np.asarray(planner.act(x, y, vx, vy), dtype=np.float32)
-
-    return policy
