@@ -4,7 +4,8 @@ A config is a frozen pydantic model. It comes from a named profile (``paper`` or
 optionally overlaid by a YAML/JSON file and by command-line overrides; the resolved config is
 written as ``config.json`` in the run directory so every run can be reproduced from its folder.
 The shared fields are declared in :mod:`train.settings`; each algorithm's fields, and the losses they
-enter, in its file under ``train/algos/``. Config files keep one flat mapping of keys.
+enter, in its file under ``train/algos/``. Config files hold flat keys (``cql_alpha: 1.0``) or an
+algorithm's section nested under its name (``cql: {cql_alpha: 1.0}``, ``td3bc: {alpha: 2.5}``).
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import yaml
 from pydantic import create_model
 
-from train.algos import NAMES, algorithms
+from train.algos import NAMES, REGISTRY, algorithm, algorithms
 from train.errors import ConfigError, TrainError
 from train.rundir import atomic_write_text
 from train.settings import BaseConfig, Precision, validated
@@ -117,6 +118,7 @@ def read_config_file(path: str | Path, _seen: tuple[Path, ...] = ()) -> dict[str
         return {}
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a mapping of config keys, got {type(data).__name__}")
+    data = flat_sections(data, f"{path}: ")
     if "base" not in data:
         return data
     base = data.pop("base")
@@ -128,6 +130,25 @@ def read_config_file(path: str | Path, _seen: tuple[Path, ...] = ()) -> dict[str
     if base_path.resolve() in {*_seen, path.resolve()}:
         raise ConfigError(f"{path}: base: {base} is already in this file's chain of bases")
     return {**read_config_file(base_path, (*_seen, path.resolve())), **data}
+
+
+def flat_sections(data: dict[str, Any], where: str = "") -> dict[str, Any]:
+    """Nested algorithm sections as flat keys: ``td3bc: {alpha: 1.0}`` (or ``{td3bc_alpha: 1.0}``)
+    is ``td3bc_alpha: 1.0``; ``cql: {n_sampled_actions: 4}`` is ``n_sampled_actions: 4``. A
+    section holds only its algorithm's own fields, and a key may not be given both ways."""
+    out = {k: v for k, v in data.items() if not (k in REGISTRY and isinstance(v, dict))}
+    for section, values in data.items():
+        if section not in out and section in REGISTRY:
+            own = sorted(set(algorithm(section).settings.model_fields) - set(BaseConfig.model_fields))
+            for key, value in values.items():
+                name = key if key in own else f"{section}_{key}"
+                if name not in own:
+                    raise ConfigError(f"{where}{section}.{key}: not a setting of {section} (its settings: "
+                                      f"{', '.join(own)})")  # fmt: skip
+                if name in out:
+                    raise ConfigError(f"{where}{section}.{key}: {name} is also given as a flat key")
+                out[name] = value
+    return out
 
 
 def load_config(path: str | Path) -> TrainConfig:
@@ -148,6 +169,7 @@ __all__ = [
     "TrainError",
     "load_config",
     "make_config",
+    "flat_sections",
     "read_config_file",
     "save_config",
 ]
