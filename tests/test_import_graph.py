@@ -27,8 +27,6 @@ ALLOWED: dict[frozenset[str], str] = {
         "relabel.sources.generate.cache", "relabel.sources.generate.door_drawer_data",
         "relabel.sources.generate.door_drawer_learner",
     }): "the generated door/drawer data, its cache and its SAC learner call each other",
-    frozenset({"train.data", "train.views"}): "train's readers of a build: views.py builds data.py's TaskRows and "
-    "data.py dispatches to views.py for a views build",
 }
 
 
@@ -143,9 +141,8 @@ def test_no_import_cycles_but_the_listed_ones():
     assert unlisted == [], f"import cycles not in ALLOWED: {unlisted}"
 
 
-def test_train_has_no_import_cycles_outside_its_build_readers():
-    train_cycles = [c for c in cycles(import_graph()) if any(m.startswith("train") for m in c)]
-    assert all(c <= {"train.data", "train.views"} for c in train_cycles), train_cycles
+def test_train_has_no_import_cycles():
+    assert [sorted(c) for c in cycles(import_graph()) if any(m.startswith("train") for m in c)] == []
 
 
 def test_reading_the_algorithm_names_imports_no_torch():

@@ -29,32 +29,11 @@ from relabel.errors import RelabelError
 from relabel.manifest import verify_build_files
 from relabel.rounds import find_round, round_dir, weights_problem
 from relabel.rounds import latest_round as newest_recorded_round
-from train.config import TrainError
 from train.losses import Batch
+from train.rows import DataError, TaskRows, check_finite
+from train.views import read_views
 
 COLUMNS = ("obs", "action", "next_obs", "reward", "terminal", "weight", "shared")
-
-
-class DataError(TrainError):
-    """An effective dataset is missing, incomplete or inconsistent with its manifest."""
-
-
-@dataclass
-class TaskRows:
-    """One task's effective dataset, own rows first (numpy, in file order permuted by ``order``)."""
-
-    obs: np.ndarray | None  # (n, obs_dim) float32; None in a views build (Dataset.store holds them)
-    actions: np.ndarray | None  # (n, act_dim) float32; None in a views build
-    next_obs: np.ndarray | None  # (n, obs_dim) float32; None in a views build
-    rewards: np.ndarray  # (n,) float32, raw units
-    terminals: np.ndarray  # (n,) float32 in {0, 1}
-    weights: np.ndarray  # (n,) float32, of the round in use
-    file_weights: np.ndarray  # (n,) float32, as written in the task file (round 0)
-    n_own: int
-    n_shared: int
-    order: np.ndarray  # (n,) int64: file row of each stored row (own rows, then shared)
-    source_rows: np.ndarray | None = None  # (n,) int64: views build only, the row of Dataset.store
-    file_rewards: np.ndarray | None = None  # (n,) float32 as in the task file, once a round replaced rewards
 
 
 @dataclass
@@ -127,8 +106,6 @@ def load_dataset(
     rels = [files[task] for task in tasks]
     store = None
     if manifest.get("layout") == "views":  # observations once, per task labels (train/views.py)
-        from train.views import read_views
-
         store, rows = read_views(out_dir, manifest, rels)
     else:
         rows = [_read_task(out_dir / rel, obs_dim, act_dim) for rel in rels]
@@ -245,18 +222,6 @@ def _read_task(path: Path, obs_dim: int, act_dim: int) -> TaskRows:
     )
     check_finite(path, rows)
     return rows
-
-
-def check_finite(path: Path, rows: TaskRows) -> None:
-    """NaN or inf in a task file would train to ``q_loss: nan``: refuse, naming column and row."""
-    for name in ("obs", "actions", "next_obs", "rewards", "weights"):
-        values = getattr(rows, name)
-        if values is None:  # a views build: the store is checked once
-            continue
-        bad = ~np.isfinite(values).reshape(len(values), -1).all(axis=1)
-        if bad.any():
-            first = int(rows.order[np.flatnonzero(bad)[0]])
-            raise DataError(f"{path}: {name}: {int(bad.sum())} rows hold NaN or inf, the first is row {first}")
 
 
 class StratifiedSampler:

@@ -3,7 +3,7 @@
 A copies build holds a full copy of every shared row per task, so memory grows with
 tasks x rows. A views build (``output.layout: views``, docs/CONTRACTS.md) is read into one
 :class:`Store` of observations, actions and next observations (memory O(rows)); each task's
-:class:`train.data.TaskRows` then carries ``source_rows`` (which store row each of its rows is)
+:class:`train.rows.TaskRows` then carries ``source_rows`` (which store row each of its rows is)
 and its own rewards, terminals and weights, and no observations of its own::
 
     store rows : 0 1 2 3 4 5 6 7 8 9        (every source transition once)
@@ -21,6 +21,9 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from relabel.layout import TransitionStore
+from train.rows import DataError, TaskRows, check_finite
+
 LABELS = ("row", "reward", "terminal", "weight", "shared")
 
 
@@ -33,11 +36,8 @@ class Store:
     next_obs: np.ndarray  # (n_source, obs_dim) float32
 
 
-def read_views(out_dir: Path, manifest: dict[str, Any], files: list[str]) -> tuple[Store, list[Any]]:
+def read_views(out_dir: Path, manifest: dict[str, Any], files: list[str]) -> tuple[Store, list[TaskRows]]:
     """The store and, per task file (label tables, in task order), its rows."""
-    from relabel.layout import TransitionStore
-    from train.data import DataError
-
     arrays = TransitionStore(out_dir, manifest).load_all()
     store = Store(arrays["obs"], arrays["action"], arrays["next_obs"])
     for name, values in (("obs", store.obs), ("actions", store.actions), ("next_obs", store.next_obs)):
@@ -48,10 +48,8 @@ def read_views(out_dir: Path, manifest: dict[str, Any], files: list[str]) -> tup
     return store, [read_label_task(out_dir / rel, len(store.obs)) for rel in files]
 
 
-def read_label_task(path: Path, n_source: int) -> Any:
-    """One task's label table as :class:`train.data.TaskRows` pointing into the store."""
-    from train.data import DataError, TaskRows, check_finite
-
+def read_label_task(path: Path, n_source: int) -> TaskRows:
+    """One task's label table as :class:`train.rows.TaskRows` pointing into the store."""
     try:
         table = pq.read_table(path, columns=list(LABELS))
     except (pa.ArrowInvalid, KeyError, OSError) as err:
