@@ -172,6 +172,7 @@ class Agent:
         self.target_low: Tensor | None = None
         self.target_high: Tensor | None = None
         self.steps_done = 0
+        self.moves_targets = True  # whether the update in progress moves the targets (Algorithm.updates_targets)
         losses = self.algorithm.losses
         self._losses: Callable[..., tuple[Tensor, dict[str, Tensor]]] = (
             torch.compile(losses, dynamic=False) if cfg.compile else losses
@@ -237,10 +238,12 @@ class Agent:
         """One gradient step of every run on ``batch`` (R, B, ...); returns metrics (R,)."""
         self.optimizer.zero_grad(set_to_none=True)
         draws = self.algorithm.noise(self, batch.obs.shape[1])
+        # A bool, not the step count, for the losses to read: a compiled loss keeps one graph per value.
+        self.moves_targets = self.algorithm.updates_targets(self.cfg, self.steps_done)
         total, metrics = self._losses(self, batch, draws)
         total.backward()
         self.optimizer.step()
-        if self.algorithm.updates_targets(self.cfg, self.steps_done):
+        if self.moves_targets:
             with torch.no_grad():
                 critic: list[Tensor] = list(self.nets["critic"].parameters())
                 target: list[Tensor] = list(self.target.parameters())

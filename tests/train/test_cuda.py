@@ -31,7 +31,7 @@ def test_iql_update_on_cuda_equals_cpu():
             assert torch.allclose(a, b.cpu(), atol=1e-4, rtol=1e-4), f"{name}.{key}"
 
 
-@pytest.mark.parametrize("algorithm", ["cql", "iql"])
+@pytest.mark.parametrize("algorithm", ["cql", "iql", "td3bc"])
 def test_compiled_bf16_update_on_cuda_is_finite_and_learns(algorithm):
     cfg = small_config(algorithm=algorithm, precision="bf16", compile=True)
     agent = Agent(cfg, OBS, ACT, TASKS, n_runs=3, device="cuda")

@@ -50,7 +50,8 @@ class Algorithm:
         value_net: a state-value network ``V(x)``.
         actor_target: a Polyak target of the actor.
         scalars: trainable per-run scalars, in optimiser order.
-        updates_targets: ``(steps done before this update) -> whether it moves the targets``.
+        updates_targets: ``(config, steps done before this update) -> whether it moves the
+            targets``; the losses read it as ``agent.moves_targets`` (TD3+BC's delayed actor).
     """
 
     name: str

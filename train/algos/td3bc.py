@@ -106,7 +106,7 @@ def losses(agent: Agent, batch: Batch, draws: tuple[Tensor, ...]) -> tuple[Tenso
     a_pi = torch.tanh(mean)
     q_pi = agent.critic_q(x, a_pi.unsqueeze(2), detach=True)[:, 0, :, 0]  # (R, B)
     loss_pi = actor_loss(q_pi, a_pi, batch.action, batch.weight, cfg.td3bc_alpha)
-    if agent.steps_done % cfg.td3bc_policy_delay == 0:
+    if agent.moves_targets:  # every td3bc_policy_delay-th update (the record's updates_targets)
         loss = loss + loss_pi
     metrics |= {"policy_loss": loss_pi, "bc_mse": (a_pi - batch.action).square().mean((-2, -1))}
     return loss.sum(), {k: v.detach() for k, v in metrics.items()}
