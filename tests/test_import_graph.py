@@ -19,8 +19,6 @@ PACKAGES = ("relabel", "train")
 # Cycles that remain, each a group of modules with the reason it stays. A strongly connected
 # component of the graph must lie inside one group; groups may shrink, never grow.
 ALLOWED: dict[frozenset[str], str] = {
-    frozenset({"relabel.engines", "relabel.engines.ray"}): "the engine dispatch imports the optional Ray engine "
-    "(ray, an extra) only when it is asked for, and that engine uses the dispatch's reachability check",
     frozenset({"relabel.cli", "relabel.generate_cli"}): "relabel's CLI mounts its generate sub-app, which "
     "shares the CLI's one-line error printer",
     frozenset({

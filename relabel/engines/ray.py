@@ -32,6 +32,7 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from relabel.contract import is_views, shard_paths
+from relabel.engines.address import check_reachable
 from relabel.qvalues import QFunction
 
 
@@ -86,8 +87,6 @@ def start_ray(address: str | None, workers: int | None) -> Any:
         address = address or os.environ.get("RAY_ADDRESS")
         # Quiet: no worker logs and no start-up banner, so an error stays the CLI's one line.
         if address:
-            from relabel.engines import check_reachable
-
             check_reachable(address)  # at once, instead of ray.init's minutes of retries
             ray.init(address=address, log_to_driver=False, logging_level=logging.WARNING)
         else:
