@@ -5,11 +5,11 @@ from __future__ import annotations
 import pytest
 import torch
 
+from tests.train.test_agent import random_batch  # the same OBS, ACT and TASKS
 from train.agent import Agent
 from train.algos.td3bc import actor_loss, smoothed_actions
 from train.checkpoint import load_critic
 from train.config import make_config, read_config_file
-from train.losses import Batch
 
 R, B, OBS, ACT, TASKS = 2, 6, 3, 2, 3
 
@@ -22,18 +22,6 @@ def gen() -> torch.Generator:
 def small_config(**changes):
     base = dict(algorithm="td3bc", actor_hidden=(16, 16), critic_hidden=(16, 16), batch_per_task=8, eval_episodes=0)
     return make_config("cpu", **{"precision": "fp32", **base, **changes})
-
-
-def random_batch(g: torch.Generator, runs: int, rows: int) -> Batch:
-    return Batch(
-        obs=torch.randn(runs, rows, OBS, generator=g),
-        action=torch.rand(runs, rows, ACT, generator=g) * 2 - 1,
-        reward=(torch.rand(runs, rows, generator=g) < 0.3).float(),
-        next_obs=torch.randn(runs, rows, OBS, generator=g),
-        terminal=(torch.rand(runs, rows, generator=g) < 0.1).float(),
-        weight=torch.rand(runs, rows, generator=g),
-        task=torch.randint(0, TASKS, (runs, rows), generator=g),
-    )
 
 
 def test_actor_loss_matches_loop(gen):
