@@ -195,7 +195,8 @@ def main() -> None:
                 got[label] = result["run_updates_per_s"]
                 warm[label] = result["warmup_s"]
                 if "gflops" in result:  # engines before the roofline print no FLOPs
-                    roof.setdefault(label, []).append((result["gflop_per_update"], result["gflops"], result["mm_gflops"]))
+                    line = (result["gflop_per_update"], result["gflops"], result["mm_gflops"])
+                    roof.setdefault(label, []).append(line)
                 table.setdefault(label, []).append(got[label])
             for label, value in got.items():
                 ratios.setdefault(label, []).append(value / got["this fp32"])
