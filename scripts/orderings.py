@@ -4,7 +4,9 @@
         results/v3/metaworld-door-drawer-learned-iql/comparison.json \\
         --pairs uds:none,cuds:uds,cds:all,uds:reward_predictor [--metric average] [--plot orderings.png]
 
-For each pair ``a:b`` (policies from any of the comparison files, which must share their tasks),
+For each pair ``a:b`` (policies from any of the comparison files, which must share their tasks;
+a file given as ``PATH@TAG`` names its policies ``policy@TAG``, so the same policy from two grids,
+say UDS on two builds, can be compared: ``filtered05/comparison.json@05 --pairs uds_filtered@05:uds``),
 the difference of the average score (or of one task's, ``--metric TASK``) of ``a`` minus ``b``,
 with two 95% intervals:
 
@@ -39,10 +41,16 @@ MIN_SEEDS = 4  # a paired interval from 3 seeds is not a resolution
 ALPHA = 0.05
 
 
-def load(paths: list[Path]) -> tuple[list[str], dict[str, dict]]:
+def load(args: list[str]) -> tuple[list[str], dict[str, dict]]:
     tasks: list[str] | None = None
     policies: dict[str, dict] = {}
-    for path in paths:
+    for arg in args:
+        path, tag = Path(arg), ""
+        if not path.exists() and "@" in arg:
+            head, _, tag = arg.rpartition("@")
+            path = Path(head)
+            if not tag:
+                sys.exit(f"{arg}: empty tag after '@' (expected PATH@TAG)")
         try:
             doc = json.loads(path.read_text())
         except (OSError, ValueError) as exc:
@@ -53,8 +61,11 @@ def load(paths: list[Path]) -> tuple[list[str], dict[str, dict]]:
             sys.exit(f"{path}: tasks {doc['tasks']} differ from {tasks}")
         tasks = doc["tasks"]
         for name, entry in doc["policies"].items():
+            if tag:
+                name, entry = f"{name}@{tag}", {**entry, "name": f"{entry['name']} ({tag})"}
             if name in policies:
-                sys.exit(f"{path}: policy {name!r} is in two comparison files")
+                sys.exit(f"{path}: policy {name!r} is in two comparison files "
+                         "(give one of them as PATH@TAG to tell them apart)")
             policies[name] = entry
     return tasks or [], policies
 
@@ -81,7 +92,7 @@ def verdict(mean: float, half: float) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("comparisons", nargs="+", type=Path)
+    parser.add_argument("comparisons", nargs="+", help="comparison.json files, each PATH or PATH@TAG")
     parser.add_argument("--pairs", required=True, help="comma-separated a:b policy pairs")
     parser.add_argument("--metric", default="average", help="'average' or a task name")
     parser.add_argument("--plot", type=Path, help="also write a forest plot of the intervals (PNG)")

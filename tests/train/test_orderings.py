@@ -74,3 +74,16 @@ def test_holm_corrects_the_family_and_three_seeds_never_resolve(tmp_path: Path) 
     assert rows["Big"][10] == "a > b"
     assert rows["Three"][10].startswith("too few seeds")  # 3 paired seeds: never resolved
     assert "Holm over 3 comparisons" in out.stdout
+
+
+def test_the_same_policy_from_two_files_is_told_apart_by_a_tag(tmp_path: Path) -> None:
+    low = _write(tmp_path / "low.json", {"uds": _entry("UDS", [0.1, 0.2, 0.3, 0.4])})
+    high = _write(tmp_path / "high.json", {"uds": _entry("UDS", [0.6, 0.7, 0.8, 0.9])})
+    clash = _run(str(low), str(high), "--pairs", "uds:uds")
+    assert clash.returncode != 0 and "PATH@TAG" in clash.stderr
+    out = _run(f"{high}@hi", str(low), "--pairs", "uds@hi:uds")
+    assert out.returncode == 0, out.stderr
+    row = next(line for line in out.stdout.splitlines() if line.startswith("| UDS (hi) | UDS |"))
+    assert row.split("|")[4].strip() == "+50.0"
+    empty = _run(f"{high}@", "--pairs", "uds:uds")
+    assert empty.returncode != 0 and "empty tag" in empty.stderr
