@@ -189,7 +189,9 @@ def plot(rows: list[dict], metric: str, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     rows = [r for r in rows if r["mean"] is not None]
-    fig, ax = plt.subplots(figsize=(7, 0.55 * len(rows) + 1.5))
+    labels = [f"{r['a']} - {r['b']}" for r in reversed(rows)]
+    width = 4.5 + 0.075 * max(len(label) for label in labels)  # the axis keeps its room beside long labels
+    fig, ax = plt.subplots(figsize=(width, 0.55 * len(rows) + 1.7))
     for i, r in enumerate(rows):
         y = len(rows) - 1 - i
         cells = [(r["mean"], r["half"], y + 0.15, "tab:blue", "unpaired (Welch)")]
@@ -201,8 +203,9 @@ def plot(rows: list[dict], metric: str, path: Path) -> None:
                         mfc=color if resolved else "white", label=label if i == 0 else None)
     ax.axvline(0, color="gray", lw=0.8)
     ax.set_yticks(range(len(rows)))
-    ax.set_yticklabels([f"{r['a']} - {r['b']}" for r in reversed(rows)])
-    ax.set_xlabel(f"difference of {metric} score (points), 95% interval; filled: excludes 0")
+    ax.set_yticklabels(labels)
+    ax.set_xlabel(f"difference of {metric} score (points), 95% interval\n"
+                  "filled: the interval excludes 0 (before the Holm correction)")
     ax.legend(loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=2, fontsize=8, frameon=False)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
