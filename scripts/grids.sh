@@ -45,7 +45,7 @@ RUN_DIR[v4own64]=runs/compare/v4-table1-own64/metaworld-door-drawer
 CONF[v4own64]=experiments/learner/iql_v4_own64.yaml
 SPEC[v4rescore1k]=specs/metaworld_door_drawer.yaml
 POLICIES[v4rescore1k]=cds,cuds
-SEEDS[v4rescore1k]=5
+SEEDS[v4rescore1k]=10  # 5 first; extended to 10 to decide the period (RESULTS, "The rescoring period")
 RUN_DIR[v4rescore1k]=runs/compare/v4-table1-rescore1k/metaworld-door-drawer
 CONF[v4rescore1k]=experiments/learner/iql_v4_rescore1k.yaml
 # The five main Meta-World policies as two processes on disjoint runs of one run dir (one core
