@@ -36,7 +36,11 @@ def main() -> None:
     for run in sorted(src.glob("*/seed*")):
         if not (run / "eval.json").exists():
             continue
-        step, steps = evaluated_step(run)
+        try:
+            step, steps = evaluated_step(run)
+        except (OSError, ValueError, KeyError) as exc:
+            print(f"{run.parent.name}/{run.name}: skipped (no readable config.json/eval.json: {exc})")
+            continue
         if step != steps:
             print(f"{run.parent.name}/{run.name}: unfinished (step {step} of {steps}), not copied")
             continue
